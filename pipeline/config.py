@@ -1,0 +1,29 @@
+"""The run configuration: one frozen dataclass per stage, assembled from one TOML file.
+
+Each stage's parameters are declared next to the code that uses them (``acquisition/planning.py`` holds
+``PlanParams``, ...) with :func:`pipeline.params.param`; this module only assembles them. The defaults
+are ``data/configs/default.toml``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.params import build, load_toml, param
+
+DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+DEFAULT_CONFIG = DATA_DIR / "configs" / "default.toml"
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run needs; sections are added by the stages."""
+
+    seed: int = param(0, lo=0, hi=2**63 - 1, doc="seed of every numpy.random.Generator in the run")
+
+
+def load_config(path: str | Path | None = None) -> RunConfig:
+    """Load and validate a run config (``None``: the built-in default)."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    return build(RunConfig, load_toml(path), source=str(path))
