@@ -1,0 +1,197 @@
+"""``scan.h5`` (schema ``rbus.scan/1``): tracked ultrasound frames, the control log and simulation truth.
+
+Layout::
+
+    /frames/image         (N, H, W) uint8     required
+    /frames/base_T_probe  (N, 4, 4) float64   required: the measured (tracked) probe pose
+    /frames/time          (N,) float64 s      required
+    /frames/<field>       (N, ...)            optional per-frame fields (confidence, base_T_ref, ...)
+    /control/<field>      (M, ...)            control-rate log (time, q, dq, tau, energy, ...)
+    /calibration/probe_T_image (4, 4)         pixel (column, row, 0, 1) -> probe metres; attr pixel_spacing_m
+    /ground_truth/<name>                      simulation truth; only evaluation reads it (static, or
+                                              per frame when declared as a frame field "ground_truth/<name>")
+    @n_frames, @n_control  rows completely written; @complete  True once the writer closed normally
+
+:class:`ScanWriter` appends frame by frame in SWMR mode and flushes after each frame, so a crash leaves
+every frame written so far readable; :func:`read_scan` reads only the rows counted as written.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from pipeline import se3, store
+
+KIND, VERSION = "scan", 1
+REQUIRED_FRAME_FIELDS = ("image", "base_T_probe", "time")
+
+
+@dataclass(frozen=True, eq=False)
+class Scan:
+    """A scan read back: per-frame and control-rate arrays keyed by field name."""
+
+    path: Path
+    frames: dict[str, np.ndarray]
+    control: dict[str, np.ndarray]
+    probe_T_image: np.ndarray
+    pixel_spacing_m: np.ndarray
+    attrs: dict
+    complete: bool
+    ground_truth: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames["time"])
+
+    @property
+    def images(self) -> np.ndarray:
+        return self.frames["image"]
+
+    @property
+    def base_T_probe(self) -> np.ndarray:
+        return self.frames["base_T_probe"]
+
+
+class ScanWriter:
+    """Append frames and control rows to a new ``scan.h5``.
+
+    Parameters
+    ----------
+    path : the file to create; an existing *complete* scan is refused unless ``overwrite``.
+    image_shape : (H, W) of every frame.
+    probe_T_image : (4, 4) pixel-to-probe calibration; ``pixel_spacing_m`` its (lateral, axial) spacing.
+    frame_fields : extra per-frame fields, name -> (shape of one frame's value, dtype); a name
+        ``"ground_truth/<name>"`` is stored as per-frame truth under /ground_truth.
+    control_fields : control-rate fields, name -> (shape of one row, dtype).
+    attrs : metadata stored as root attributes (strings, numbers) or JSON (dicts/lists).
+    ground_truth : static simulation truth, name -> array (e.g. ``base_T_phantom``).
+    """
+
+    def __init__(self, path: str | Path, image_shape: tuple[int, int], probe_T_image: np.ndarray,
+                 pixel_spacing_m: tuple[float, float], frame_fields: dict | None = None,
+                 control_fields: dict | None = None, attrs: dict | None = None,
+                 ground_truth: dict | None = None, overwrite: bool = False):
+        self.path = Path(path)
+        if self.path.exists() and not overwrite and _is_complete(self.path):
+            raise store.StoreError(f"{self.path} holds a finished scan; pass --force (overwrite=True) to replace it")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = h5py.File(self.path, "w", libver="latest")
+        f = self._f
+        f.attrs["schema"] = store.schema_name(KIND, VERSION)
+        f.attrs["complete"] = False
+        f.attrs["n_frames"] = 0
+        f.attrs["n_control"] = 0
+        for key, value in (attrs or {}).items():
+            f.attrs[key] = json.dumps(value) if isinstance(value, (dict, list, tuple)) else value
+        cal = f.create_group("calibration")
+        cal["probe_T_image"] = np.asarray(probe_T_image, float)
+        cal.attrs["pixel_spacing_m"] = np.asarray(pixel_spacing_m, float)
+        specs = {"image": (tuple(image_shape), np.uint8), "base_T_probe": ((4, 4), np.float64),
+                 "time": ((), np.float64), **(frame_fields or {})}
+        self._frame_names = tuple(specs)
+        self._control_names = tuple(control_fields or {})
+        truth = f.create_group("ground_truth")
+        for name, value in (ground_truth or {}).items():
+            truth[name] = np.asarray(value)
+        self._datasets = {}
+        for group, fields in (("frames", specs), ("control", control_fields or {})):
+            g = f.require_group(group)
+            for name, (shape, dtype) in fields.items():
+                shape = tuple(shape)
+                chunk_rows = max(1, min(256, (1 << 18) // max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)))
+                where = f if name.startswith("ground_truth/") else g
+                self._datasets[group, name] = where.create_dataset(
+                    name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, chunks=(chunk_rows, *shape),
+                    compression="gzip" if name in ("image", "confidence") else None)
+        self._n_frames = 0
+        self._n_control = 0
+        f.swmr_mode = True
+
+    def append_frame(self, values: dict[str, np.ndarray]) -> None:
+        """Append one frame; every declared frame field must be given. Flushed before returning."""
+        self._append("frames", self._frame_names, values, self._n_frames)
+        self._n_frames += 1
+        self._f.attrs["n_frames"] = self._n_frames
+        self._f.flush()
+
+    def append_control(self, values: dict[str, np.ndarray]) -> None:
+        """Append one control-rate row (flushed with the next frame)."""
+        self._append("control", self._control_names, values, self._n_control)
+        self._n_control += 1
+        self._f.attrs["n_control"] = self._n_control
+
+    def _append(self, group: str, names: tuple, values: dict, row: int) -> None:
+        missing = set(names) - set(values)
+        extra = set(values) - set(names)
+        if missing or extra:
+            raise ValueError(f"{self.path}: {group} row {row}: missing fields {sorted(missing)}, "
+                             f"undeclared fields {sorted(extra)}")
+        for name in names:
+            ds = self._datasets[group, name]
+            ds.resize(row + 1, axis=0)
+            ds[row] = values[name]
+
+    def close(self, complete: bool = True) -> None:
+        """Close the file; ``complete`` marks the scan finished (a crash leaves it False)."""
+        if self._f.id.valid:
+            self._f.attrs["complete"] = bool(complete)
+            self._f.close()
+
+    def __enter__(self) -> "ScanWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(complete=exc_type is None)
+
+
+def _is_complete(path: Path) -> bool:
+    try:
+        with h5py.File(path, "r") as f:
+            return bool(f.attrs.get("complete", False))
+    except OSError:
+        return False
+
+
+def read_scan(path: str | Path, require_complete: bool = False, with_ground_truth: bool = False) -> Scan:
+    """Read a scan; only fully written rows are returned, so an interrupted scan reads back cleanly.
+
+    Raises StoreError when a required field is missing, counts disagree, or a pose is not rigid.
+    """
+    path = Path(path)
+    with store.open_h5(path, KIND, VERSION) as f:
+        complete = bool(f.attrs.get("complete", False))
+        if require_complete and not complete:
+            raise store.StoreError(f"{path} is an unfinished scan (the writer was interrupted); rerun "
+                                   f"`rbus scan` or pass an interrupted scan explicitly")
+        for name in REQUIRED_FRAME_FIELDS:
+            if f"frames/{name}" not in f:
+                raise store.StoreError(f"{path}: missing frame field /frames/{name}")
+        n = int(f.attrs.get("n_frames", len(f["frames/time"])))
+        frames = {}
+        for name, ds in f["frames"].items():
+            if len(ds) < n:
+                raise store.StoreError(f"{path}: /frames/{name} has {len(ds)} rows but the scan has {n} frames")
+            frames[name] = ds[:n]
+        m = int(f.attrs.get("n_control", 0))
+        control = {name: ds[:m] for name, ds in f["control"].items()} if "control" in f else {}
+        if n == 0:
+            raise store.StoreError(f"{path} holds no frames; the scan stopped before its first image")
+        try:
+            se3.check_rigid(frames["base_T_probe"], f"{path}:/frames/base_T_probe")
+        except se3.TransformError as exc:
+            raise store.StoreError(str(exc)) from exc
+        probe_T_image = store.dataset(f, "calibration/probe_T_image", (4, 4))
+        spacing = np.asarray(f["calibration"].attrs.get("pixel_spacing_m", [np.nan, np.nan]), float)
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+        truth = {}
+        if with_ground_truth and "ground_truth" in f:
+            for name, ds in f["ground_truth"].items():
+                per_frame = ds.maxshape and ds.maxshape[0] is None
+                truth[name] = ds[:n] if per_frame else ds[()]
+    return Scan(path=path, frames=frames, control=control, probe_T_image=probe_T_image,
+                pixel_spacing_m=spacing, attrs=attrs, complete=complete, ground_truth=truth)
