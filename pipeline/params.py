@@ -112,7 +112,7 @@ def _convert(value: Any, annotation: Any, meta: dict, key: str, source: str) -> 
             return tuple(_convert(v, args[0], meta, f"{key}[{i}]", source) for i, v in enumerate(value))
         if len(args) != len(value):
             raise ConfigError(f"{source}: {key} must have {len(args)} elements, got {len(value)}")
-        return tuple(_convert(v, a, meta, f"{key}[{i}]", source) for i, (v, a) in enumerate(zip(args, value)))
+        return tuple(_convert(v, a, meta, f"{key}[{i}]", source) for i, (a, v) in enumerate(zip(args, value)))
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{source}: {key} must be a number, got {value!r}")

@@ -1,0 +1,49 @@
+"""The rbus command line: every subcommand has --help; user errors are one line with exit status 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from pipeline.cli import build_parser, main
+
+
+def _subcommands():
+    parser = build_parser()
+    action = next(a for a in parser._actions if a.dest == "command")
+    return sorted(action.choices)
+
+
+def test_every_subcommand_has_help(capsys):
+    names = _subcommands()
+    assert {"bench", "view"} <= set(names)
+    for name in names:
+        with pytest.raises(SystemExit) as exit_:
+            main([name, "--help"])
+        assert exit_.value.code == 0
+        assert "usage: rbus " + name in capsys.readouterr().out
+
+
+def test_console_script_runs():
+    out = subprocess.run([sys.executable, "-m", "pipeline.cli", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "COMMAND" in out.stdout
+
+
+def test_view_without_recording_is_a_clear_error(tmp_path, capsys):
+    assert main(["view", str(tmp_path)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_view_without_display_says_how(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    (tmp_path / "run.rrd").write_bytes(b"")
+    assert main(["view", str(tmp_path)]) == 0
+    assert "rerun run.rrd" in capsys.readouterr().out
+
+
+def test_bench_lists_and_refuses_unknown(capsys):
+    assert main(["bench", "--list"]) == 0
+    assert main(["bench", "no-such-benchmark"]) == 2

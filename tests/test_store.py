@@ -1,0 +1,107 @@
+"""The HDF5 store: schema checks, atomic whole-file writes, and scan.h5 appended frame by frame."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from acquisition.probe import ProbeParams
+from pipeline import store
+from pipeline.store.scan import ScanWriter, read_scan
+
+
+def _writer(path, **kw):
+    probe = ProbeParams()
+    return ScanWriter(path, (probe.rows, probe.columns), probe.probe_T_image(), probe.pixel_spacing_m,
+                      frame_fields={"confidence": ((probe.rows, probe.columns), np.float32),
+                                    "ground_truth/base_T_probe": ((4, 4), np.float64)},
+                      control_fields={"q": ((7,), np.float64)},
+                      ground_truth={"base_T_phantom": np.eye(4)}, **kw)
+
+
+def _frame(i):
+    pose = np.eye(4)
+    pose[0, 3] = 0.001 * i
+    return {"image": np.full((145, 100), i, np.uint8), "base_T_probe": pose, "time": i / 24,
+            "confidence": np.ones((145, 100), np.float32), "ground_truth/base_T_probe": pose}
+
+
+def test_schema_is_checked(tmp_path):
+    path = tmp_path / "x.h5"
+    with store.atomic_h5(path, "plan", 1) as f:
+        f["a"] = 1
+    with store.open_h5(path, "plan", 1) as f:
+        assert f["a"][()] == 1
+    with pytest.raises(store.StoreError, match="rbus.plan/1 file, not rbus.scan"):
+        store.open_h5(path, "scan", 1)
+    with h5py.File(path, "a") as f:
+        f.attrs["schema"] = "rbus.plan/7"
+    with pytest.raises(store.StoreError, match="newer than this rbus reads"):
+        store.open_h5(path, "plan", 1)
+    with pytest.raises(store.StoreError, match="does not exist"):
+        store.open_h5(tmp_path / "missing.h5", "plan", 1)
+    (tmp_path / "junk.h5").write_bytes(b"not hdf5")
+    with pytest.raises(store.StoreError, match="not a readable HDF5"):
+        store.open_h5(tmp_path / "junk.h5", "plan", 1)
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+    path = tmp_path / "v.h5"
+    with pytest.raises(RuntimeError):
+        with store.atomic_h5(path, "volume", 1) as f:
+            f["a"] = 1
+            raise RuntimeError("interrupted")
+    assert not path.exists() and not list(tmp_path.iterdir())
+
+
+def test_scan_round_trip_and_ground_truth(tmp_path):
+    path = tmp_path / "scan.h5"
+    with _writer(path) as w:
+        for i in range(5):
+            w.append_control({"q": np.full(7, i)})
+            w.append_frame(_frame(i))
+    scan = read_scan(path, require_complete=True, with_ground_truth=True)
+    assert scan.complete and scan.n_frames == 5
+    assert scan.images[3].max() == 3 and scan.base_T_probe[4][0, 3] == pytest.approx(0.004)
+    assert scan.control["q"].shape == (5, 7)
+    assert np.allclose(scan.ground_truth["base_T_phantom"], np.eye(4))
+    assert scan.ground_truth["base_T_probe"].shape == (5, 4, 4)
+    assert "base_T_phantom" not in read_scan(path).ground_truth
+
+
+def test_unfinished_scan_reads_written_frames_and_refuses_overwrite(tmp_path):
+    path = tmp_path / "scan.h5"
+    w = _writer(path)
+    for i in range(3):
+        w.append_frame(_frame(i))
+    # a frame half-written when the process died: rows beyond n_frames are ignored
+    w._datasets["frames", "image"].resize(4, axis=0)
+    w.close(complete=False)
+    scan = read_scan(path)
+    assert not scan.complete and scan.n_frames == 3
+    with pytest.raises(store.StoreError, match="unfinished scan"):
+        read_scan(path, require_complete=True)
+    with _writer(path) as w:  # an unfinished scan may be replaced
+        w.append_frame(_frame(0))
+    with pytest.raises(store.StoreError, match="--force"):
+        _writer(path)
+    _writer(path, overwrite=True).close()
+
+
+def test_scan_field_errors_name_the_field(tmp_path):
+    path = tmp_path / "scan.h5"
+    with _writer(path) as w:
+        with pytest.raises(ValueError, match=r"missing fields \['confidence'\]"):
+            frame = _frame(0)
+            del frame["confidence"]
+            w.append_frame(frame)
+        bad = _frame(1)
+        bad["base_T_probe"] = np.diag([2.0, 1, 1, 1])
+        w.append_frame(bad)
+    with pytest.raises(store.StoreError, match="not rigid"):
+        read_scan(path)
+    empty = tmp_path / "empty.h5"
+    _writer(empty).close()
+    with pytest.raises(store.StoreError, match="holds no frames"):
+        read_scan(empty)
