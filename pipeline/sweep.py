@@ -1,0 +1,118 @@
+"""Sweeps: many independent tasks over local processes, or over a Dask cluster with ``scheduler=ADDRESS``.
+
+A sweep is a list of named :class:`Task`\\ s; :func:`run_sweep` runs them and returns one
+:class:`Outcome` per task, in the tasks' order, whether it succeeded or not: a failed task is reported by
+name with its error and the rest of the sweep still completes.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from pipeline.progress import say
+
+
+@dataclass(frozen=True)
+class Task:
+    """One unit of a sweep: ``fn(**kwargs)`` under a unique ``name``. ``fn`` must be importable (picklable)."""
+
+    name: str
+    fn: Callable[..., Any]
+    kwargs: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """The result of a task, or the error that stopped it."""
+
+    name: str
+    result: Any = None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+def _call(task: Task) -> Any:
+    return task.fn(**task.kwargs)
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}\n" + "".join(traceback.format_exception(exc)[-3:])
+
+
+def run_sweep(tasks: list[Task], workers: int | None = None, scheduler: str | None = None,
+              label: str = "sweep") -> list[Outcome]:
+    """Run ``tasks`` and return their outcomes in order.
+
+    Parameters
+    ----------
+    workers : local worker processes (default: the machine's cores); 1 runs in this process.
+    scheduler : a dask.distributed scheduler address (``tcp://host:8786``) to run on a cluster instead.
+    label : shown in the progress lines.
+    """
+    names = [t.name for t in tasks]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{label}: task names must be unique, got duplicates in {names}")
+    if scheduler:
+        return _run_dask(tasks, scheduler, label)
+    workers = workers or os.cpu_count() or 1
+    outcomes: dict[str, Outcome] = {}
+    if workers == 1:
+        for task in tasks:
+            outcomes[task.name] = _run_here(task)
+            _report(label, outcomes[task.name], len(outcomes), len(tasks))
+    else:
+        with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(_call, t): t.name for t in tasks}
+            for future in cf.as_completed(futures):
+                name = futures[future]
+                try:
+                    outcomes[name] = Outcome(name, result=future.result())
+                except Exception as exc:  # noqa: BLE001 - a failed task is reported, not fatal
+                    outcomes[name] = Outcome(name, error=_describe(exc))
+                _report(label, outcomes[name], len(outcomes), len(tasks))
+    return [outcomes[n] for n in names]
+
+
+def _run_here(task: Task) -> Outcome:
+    try:
+        return Outcome(task.name, result=_call(task))
+    except Exception as exc:  # noqa: BLE001
+        return Outcome(task.name, error=_describe(exc))
+
+
+def _run_dask(tasks: list[Task], scheduler: str, label: str) -> list[Outcome]:
+    from dask.distributed import Client, as_completed
+
+    try:
+        client = Client(scheduler, timeout="10s")
+    except OSError as exc:
+        raise ValueError(f"{label}: cannot reach the Dask scheduler at {scheduler} ({exc}); start one with "
+                         f"`dask scheduler` and workers with `dask worker {scheduler}`") from exc
+    with client:
+        futures = {client.submit(_call, t, key=f"{label}-{t.name}", pure=False): t.name for t in tasks}
+        outcomes: dict[str, Outcome] = {}
+        for future in as_completed(futures):
+            name = futures[future]
+            try:
+                outcomes[name] = Outcome(name, result=future.result())
+            except Exception as exc:  # noqa: BLE001
+                outcomes[name] = Outcome(name, error=_describe(exc))
+            _report(label, outcomes[name], len(outcomes), len(tasks))
+    return [outcomes[t.name] for t in tasks]
+
+
+def _report(label: str, outcome: Outcome, done: int, total: int) -> None:
+    status = "ok" if outcome.ok else "FAILED: " + outcome.error.splitlines()[0]
+    say(f"{label}: {done}/{total} {outcome.name} {status}")
+
+
+def failures(outcomes: list[Outcome]) -> list[Outcome]:
+    """The outcomes that failed."""
+    return [o for o in outcomes if not o.ok]
