@@ -1,0 +1,167 @@
+"""Confidence-map visual servo (paper II.D): two probe degrees of freedom adjusted at the image rate.
+
+Each frame the servo turns the features of the confidence map (:mod:`acquisition.servo_features`) into a
+translation ``dz`` along the probe axis (into tissue when the mean confidence is below its set point)
+and an in-plane rotation ``dtheta`` about the probe's y axis *about the end of the transducer that keeps
+contact* (the end on the side of the barycentre). They accumulate as in eq. 1::
+
+    adj_T_vs(i)  = H_dz · H_t · H_dtheta · H_t^-1        (H_t: translation of ±aperture/2 along x)
+    ref_T_adj(i) = ref_T_adj(i-1) · adj_T_vs(i)           (limited to the configured deviation)
+    base_T_vs(i) = base_T_ref(i) · ref_T_adj(i)
+
+The paper's eq. 1 writes H_dz H_t H_dtheta; the trailing H_t^-1 returns to the probe origin so that the
+rotation is *about* the transducer end rather than a rotation plus a shift of the frame by half a width.
+
+Controllers (``ServoParams.controller``), both on the rates of the two adjustments:
+
+- ``pd``: the paper's PD with third-order error scaling, per error e:
+  ``rate = kp · (e + k3 · e^3) + kd · de/dt``; the increment is ``rate · dt``. Because increments
+  accumulate, this acts on the pose like a PI controller on the error (the kp term integrates).
+- ``pd_ff``: the same PD plus a feed-forward rate from the planned surface: how fast the surface ahead
+  of the reference moves along the probe axis and tilts in-plane as the reference advances (given by the
+  trajectory, :mod:`acquisition.trajectory`), so the PD only corrects what the model got wrong, and the
+  D gain is scheduled down when the confidence shows no contact (the barycentre is then noise).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from acquisition.probe import ProbeParams
+from acquisition.servo_features import ServoFeatures
+from pipeline import se3
+from pipeline.params import param
+
+
+@dataclass(frozen=True)
+class ServoParams:
+    """Visual-servo gains, set point, feature section and safety bounds."""
+
+    enabled: bool = param(True, doc="adjust the reference with the confidence-map servo")
+    controller: str = param("pd", choices=("pd", "pd_ff"), doc="the paper's PD, or PD + planned-surface feed-forward")
+    c_set: float = param(0.75, lo=0.0, hi=1.0, doc="set point of the top section's mean confidence")
+    top_section_depth_m: float = param(0.008, lo=0.001, hi=0.05, doc="depth of the top section P (skin, fat), m")
+    kp_z: float = param(0.03, lo=0.0, hi=1.0, doc="z rate per unit confidence error, m/s")
+    kd_z: float = param(0.002, lo=0.0, hi=1.0, doc="z rate per unit confidence-error rate, m")
+    k3_z: float = param(4.0, lo=0.0, hi=1e3, doc="third-order scaling of the confidence error (1/unit^2)")
+    kp_theta: float = param(1.5, lo=0.0, hi=50.0, doc="rotation rate per rad of barycentre angle, 1/s")
+    kd_theta: float = param(0.05, lo=0.0, hi=10.0, doc="rotation rate per rad/s of barycentre-angle rate")
+    k3_theta: float = param(20.0, lo=0.0, hi=1e4, doc="third-order scaling of the angle error, 1/rad^2")
+    derivative_filter_s: float = param(0.1, lo=0.0, hi=2.0, doc="time constant of the error-rate low-pass, s")
+    max_rate_z_m_s: float = param(0.02, lo=1e-4, hi=0.2, doc="largest z adjustment rate, m/s")
+    max_rate_theta_rad_s: float = param(0.5, lo=1e-3, hi=5.0, doc="largest rotation adjustment rate, rad/s")
+    max_translation_m: float = param(0.025, lo=0.0, hi=0.1, doc="largest deviation from the reference, m")
+    max_rotation_rad: float = param(0.35, lo=0.0, hi=1.5, doc="largest rotation away from the reference, rad")
+    min_contact_confidence: float = param(0.15, lo=0.0, hi=1.0,
+                                          doc="pd_ff: below this mean confidence the angle is not trusted")
+
+    def validate(self) -> None:
+        if self.c_set <= self.min_contact_confidence and self.controller == "pd_ff":
+            raise ValueError(f"c_set {self.c_set} must exceed min_contact_confidence {self.min_contact_confidence}")
+
+
+@dataclass(frozen=True)
+class ServoStep:
+    """One servo update: the increments, the pivot used and the accumulated adjustment."""
+
+    dz_m: float
+    dtheta_rad: float
+    pivot_x_m: float
+    ref_T_adj: np.ndarray
+    limited: bool
+
+
+def adjustment(dz_m: float, dtheta_rad: float, pivot_x_m: float) -> np.ndarray:
+    """adj_T_vs = H_dz · H_t · H_dtheta · H_t^-1: a shift ``dz_m`` along probe z, then a rotation of
+    ``dtheta_rad`` about the probe's y axis through the point (``pivot_x_m``, 0, 0). Shape (4, 4)."""
+    H_dz = se3.make(translation=(0.0, 0.0, dz_m))
+    H_t = se3.make(translation=(pivot_x_m, 0.0, 0.0))
+    c, s = np.cos(dtheta_rad), np.sin(dtheta_rad)
+    H_dtheta = se3.make(rotation=np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]))
+    return H_dz @ H_t @ H_dtheta @ se3.inv(H_t)
+
+
+def planar_parameters(ref_T_adj: np.ndarray) -> tuple[float, float, float]:
+    """(x, z, theta) of an adjustment in the probe's x-z plane (rotation about y by theta)."""
+    return float(ref_T_adj[0, 3]), float(ref_T_adj[2, 3]), float(np.arctan2(ref_T_adj[0, 2], ref_T_adj[0, 0]))
+
+
+def limit_deviation(ref_T_adj: np.ndarray, max_translation_m: float, max_rotation_rad: float
+                    ) -> tuple[np.ndarray, bool]:
+    """Clamp an in-plane adjustment to |theta| <= max_rotation_rad and |translation| <= max_translation_m.
+
+    Returns the (possibly) clamped adjustment and whether it was clamped.
+    """
+    x, z, theta = planar_parameters(ref_T_adj)
+    t = np.array([x, z])
+    norm = float(np.hypot(x, z))
+    limited = False
+    if abs(theta) > max_rotation_rad:
+        theta = float(np.clip(theta, -max_rotation_rad, max_rotation_rad))
+        limited = True
+    if norm > max_translation_m:
+        t = t * (max_translation_m / norm)
+        limited = True
+    if not limited:
+        return ref_T_adj, False
+    c, s = np.cos(theta), np.sin(theta)
+    return se3.make(np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]), (t[0], 0.0, t[1])), True
+
+
+class VisualServo:
+    """The servo state: the accumulated adjustment ref_T_adj and the filtered error rates.
+
+    Parameters
+    ----------
+    params : gains, set point and bounds.
+    probe : the probe (its aperture sets the pivot H_t).
+    """
+
+    def __init__(self, params: ServoParams, probe: ProbeParams):
+        self.params = params
+        self.half_width_m = probe.aperture_m / 2
+        self.reset()
+
+    def reset(self, ref_T_adj: np.ndarray | None = None) -> None:
+        """Start again from ``ref_T_adj`` (default identity) with no error history."""
+        self.ref_T_adj = np.eye(4) if ref_T_adj is None else np.asarray(ref_T_adj, float).copy()
+        self._previous: np.ndarray | None = None
+        self._rate = np.zeros(2)
+
+    def step(self, features: ServoFeatures, dt_s: float, feedforward_rate: tuple[float, float] = (0.0, 0.0)
+             ) -> ServoStep:
+        """Update from one frame's features, ``dt_s`` after the previous frame.
+
+        ``feedforward_rate`` is (dz/dt m/s, dtheta/dt rad/s) of the planned surface under the reference;
+        only the ``pd_ff`` controller uses it.
+        """
+        p = self.params
+        errors = np.array([features.e_c, features.e_theta_rad])
+        if self._previous is not None and dt_s > 0:
+            raw = (errors - self._previous) / dt_s
+            alpha = dt_s / (p.derivative_filter_s + dt_s)
+            self._rate = self._rate + alpha * (raw - self._rate)
+        self._previous = errors
+        e_c, e_theta = errors
+        de_c, de_theta = self._rate
+        kd_theta = p.kd_theta
+        rate_z = p.kp_z * (e_c + p.k3_z * e_c**3) + p.kd_z * de_c
+        rate_theta = p.kp_theta * (e_theta + p.k3_theta * e_theta**3)
+        if p.controller == "pd_ff":
+            # Without contact the barycentre carries no orientation information: hold the angle.
+            trust = np.clip(features.c_mean / p.min_contact_confidence, 0.0, 1.0)
+            rate_theta *= trust
+            kd_theta *= trust
+            rate_z += feedforward_rate[0]
+            rate_theta += feedforward_rate[1]
+        rate_theta += kd_theta * de_theta
+        rate_z = float(np.clip(rate_z, -p.max_rate_z_m_s, p.max_rate_z_m_s))
+        rate_theta = float(np.clip(rate_theta, -p.max_rate_theta_rad_s, p.max_rate_theta_rad_s))
+        dz, dtheta = rate_z * dt_s, rate_theta * dt_s
+        pivot = self.half_width_m if e_theta >= 0 else -self.half_width_m
+        candidate = self.ref_T_adj @ adjustment(dz, dtheta, pivot)
+        self.ref_T_adj, limited = limit_deviation(candidate, p.max_translation_m, p.max_rotation_rad)
+        return ServoStep(dz_m=dz, dtheta_rad=dtheta, pivot_x_m=pivot, ref_T_adj=self.ref_T_adj.copy(),
+                         limited=limited)
