@@ -47,7 +47,7 @@ def _describe(exc: BaseException) -> str:
 
 
 def run_sweep(tasks: list[Task], workers: int | None = None, scheduler: str | None = None,
-              label: str = "sweep") -> list[Outcome]:
+              label: str = "sweep", connect_timeout_s: float = 10.0) -> list[Outcome]:
     """Run ``tasks`` and return their outcomes in order.
 
     Parameters
@@ -55,12 +55,13 @@ def run_sweep(tasks: list[Task], workers: int | None = None, scheduler: str | No
     workers : local worker processes (default: the machine's cores); 1 runs in this process.
     scheduler : a dask.distributed scheduler address (``tcp://host:8786``) to run on a cluster instead.
     label : shown in the progress lines.
+    connect_timeout_s : how long to wait for the Dask scheduler.
     """
     names = [t.name for t in tasks]
     if len(set(names)) != len(names):
         raise ValueError(f"{label}: task names must be unique, got duplicates in {names}")
     if scheduler:
-        return _run_dask(tasks, scheduler, label)
+        return _run_dask(tasks, scheduler, label, connect_timeout_s)
     workers = workers or os.cpu_count() or 1
     outcomes: dict[str, Outcome] = {}
     if workers == 1:
@@ -87,11 +88,11 @@ def _run_here(task: Task) -> Outcome:
         return Outcome(task.name, error=_describe(exc))
 
 
-def _run_dask(tasks: list[Task], scheduler: str, label: str) -> list[Outcome]:
+def _run_dask(tasks: list[Task], scheduler: str, label: str, timeout_s: float) -> list[Outcome]:
     from dask.distributed import Client, as_completed
 
     try:
-        client = Client(scheduler, timeout="10s")
+        client = Client(scheduler, timeout=f"{timeout_s}s")
     except OSError as exc:
         raise ValueError(f"{label}: cannot reach the Dask scheduler at {scheduler} ({exc}); start one with "
                          f"`dask scheduler` and workers with `dask worker {scheduler}`") from exc

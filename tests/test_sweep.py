@@ -34,4 +34,4 @@ def test_duplicate_names_and_unreachable_scheduler_are_refused():
     with pytest.raises(ValueError, match="unique"):
         run_sweep([Task("a", square, {"x": 1}), Task("a", square, {"x": 2})])
     with pytest.raises(ValueError, match="cannot reach the Dask scheduler"):
-        run_sweep(_tasks(), scheduler="tcp://127.0.0.1:1")
+        run_sweep(_tasks(), scheduler="tcp://127.0.0.1:1", connect_timeout_s=1.0)
