@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Iterator
 
 import rerun as rr
+import rerun.blueprint as rrb
 
 APPLICATION_ID = "rbus"
 
@@ -59,13 +60,36 @@ def rerun_cli() -> str:
     return str(exe) if exe.exists() else (shutil.which("rerun") or "rerun")
 
 
+def blueprint() -> rrb.Blueprint:
+    """The layout a newcomer sees first: the 3D scene left; image, confidence map and time series right."""
+    plots = [rrb.TimeSeriesView(origin=f"plots/{name}", name=title) for name, title in (
+        ("confidence", "mean confidence"), ("servo", "servo adjustments"), ("contact", "contact force (N)"),
+        ("energy", "energy (J)"), ("power", "power (W)"), ("saip", "lambda, beta"), ("tanks", "tank energy (J)"))]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="world", name="scene (robot base frame)"),
+            rrb.Vertical(
+                rrb.Horizontal(rrb.Spatial2DView(origin="image/ultrasound", name="ultrasound"),
+                               rrb.Spatial2DView(origin="image/confidence", name="confidence map")),
+                rrb.Tabs(*plots),
+                row_shares=[1, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=False,
+    )
+
+
 def merge_run(out_dir: str | Path) -> Path:
-    """Merge every finished ``DIR/rerun/*.rrd`` into ``DIR/run.rrd`` and return its path."""
+    """Merge every finished ``DIR/rerun/*.rrd`` (and the layout) into ``DIR/run.rrd``; return its path."""
     out_dir = Path(out_dir)
     parts = sorted((out_dir / "rerun").glob("*.rrd"))
     target = out_dir / "run.rrd"
     if not parts:
         return target
+    layout = out_dir / "rerun" / "layout.rbl"
+    blueprint().save(APPLICATION_ID, layout)
+    parts.append(layout)
     tmp = target.with_name("run.rrd.partial")
     with tmp.open("wb") as f:
         subprocess.run([rerun_cli(), "rrd", "merge", *map(str, parts)], stdout=f, check=True,
