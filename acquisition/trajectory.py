@@ -1,0 +1,164 @@
+"""The scan's reference trajectory: phases in time and the planned path at the scan speed.
+
+Phases, in order (:class:`Phase`)::
+
+    APPROACH  start pose -> hover pose ``approach_height_m`` back along the probe axis from waypoint 0
+    DESCEND   hover -> waypoint 0 at ``descend_speed_m_s``
+    SETTLE    hold waypoint 0 for ``settle_s`` (the servo finds contact)
+    SCAN      the reference advances along the path at ``scan_speed_m_s`` (s = v t)
+    LIFT      back along the probe axis by ``lift_height_m`` from the last waypoint
+    RETRACT   lifted pose -> start pose
+    DONE      hold the start pose
+
+Point-to-point phases follow a quintic (minimum-jerk) time profile; poses between two poses are
+interpolated linearly in position and by slerp in rotation (:func:`pipeline.se3.interpolate`), so the
+reference is continuous with zero velocity at phase boundaries (except SCAN, which moves at constant
+speed). The servo adjusts the reference in SETTLE and SCAN and holds its adjustment afterwards.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline import se3
+from pipeline.errors import InputError
+from pipeline.params import param
+
+
+@dataclass(frozen=True)
+class TrajectoryParams:
+    """Timing of the scan phases and the scan speed."""
+
+    scan_speed_m_s: float = param(0.01, lo=1e-4, hi=0.1, doc="speed of the reference along the path, m/s")
+    approach_height_m: float = param(0.03, lo=0.0, hi=0.3, doc="hover distance before the first waypoint, m")
+    approach_duration_s: float = param(2.0, lo=0.1, hi=60.0, doc="time from the start pose to the hover pose, s")
+    descend_speed_m_s: float = param(0.015, lo=1e-3, hi=0.2, doc="speed of the descent to contact, m/s")
+    settle_s: float = param(0.5, lo=0.0, hi=30.0, doc="dwell at the first waypoint before scanning, s")
+    lift_height_m: float = param(0.03, lo=0.0, hi=0.3, doc="lift-off distance along the probe axis, m")
+    lift_speed_m_s: float = param(0.02, lo=1e-3, hi=0.2, doc="lift-off speed, m/s")
+    retract_duration_s: float = param(2.0, lo=0.1, hi=60.0, doc="time from the lifted pose to the start pose, s")
+
+
+class Phase(enum.IntEnum):
+    APPROACH = 0
+    DESCEND = 1
+    SETTLE = 2
+    SCAN = 3
+    LIFT = 4
+    RETRACT = 5
+    DONE = 6
+
+
+SERVO_ACTIVE = (Phase.SETTLE, Phase.SCAN)
+
+
+class TrajectoryError(InputError):
+    """The planned path cannot be followed as given (too few waypoints, non-increasing s)."""
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The reference at one instant."""
+
+    phase: Phase
+    base_T_ref: np.ndarray
+    s_m: float          # arc length of the reference along the path (0 before SCAN, path length after)
+
+
+def minimum_jerk(u: np.ndarray | float) -> np.ndarray | float:
+    """Quintic profile 10u^3 - 15u^4 + 6u^5 on u clipped to [0, 1]: 0 -> 1 with zero end velocity/acceleration."""
+    u = np.clip(u, 0.0, 1.0)
+    return u**3 * (10 - 15 * u + 6 * u**2)
+
+
+def along_axis(base_T_probe: np.ndarray, distance_m: float) -> np.ndarray:
+    """The pose moved ``distance_m`` along its own z axis (negative: back out of the tissue)."""
+    return base_T_probe @ se3.make(translation=(0.0, 0.0, distance_m))
+
+
+class ScanTrajectory:
+    """Reference poses of one scan in time.
+
+    Parameters
+    ----------
+    waypoints : (N, 4, 4) planned base_T_probe along the path, N >= 2.
+    s_m : (N,) increasing arc length of the waypoints, m.
+    base_T_start : the probe pose the robot starts (and ends) at.
+    params : phase timing and scan speed.
+    """
+
+    def __init__(self, waypoints: np.ndarray, s_m: np.ndarray, base_T_start: np.ndarray, params: TrajectoryParams):
+        waypoints = se3.check_rigid(waypoints, "plan waypoints")
+        s_m = np.asarray(s_m, float)
+        if waypoints.ndim != 3 or len(waypoints) < 2 or s_m.shape != (len(waypoints),):
+            raise TrajectoryError(f"a scan needs at least 2 waypoints with one arc length each; got "
+                                  f"{waypoints.shape[:-2]} poses and {s_m.shape} arc lengths")
+        if np.any(np.diff(s_m) <= 0):
+            k = int(np.argmax(np.diff(s_m) <= 0))
+            raise TrajectoryError(f"waypoint arc lengths must increase; waypoint {k + 1} has s = {s_m[k + 1]:.4f} m "
+                                  f"after {s_m[k]:.4f} m; replan the path")
+        self.waypoints = waypoints
+        self.s_m = s_m - s_m[0]
+        self.length_m = float(self.s_m[-1])
+        self.params = params
+        self.base_T_start = se3.check_rigid(base_T_start, "start pose")
+        self.hover = along_axis(waypoints[0], -params.approach_height_m)
+        self.lifted = along_axis(waypoints[-1], -params.lift_height_m)
+        durations = {
+            Phase.APPROACH: params.approach_duration_s,
+            Phase.DESCEND: params.approach_height_m / params.descend_speed_m_s,
+            Phase.SETTLE: params.settle_s,
+            Phase.SCAN: self.length_m / params.scan_speed_m_s,
+            Phase.LIFT: params.lift_height_m / params.lift_speed_m_s,
+            Phase.RETRACT: params.retract_duration_s,
+        }
+        self.durations = durations
+        self.starts = {}
+        t = 0.0
+        for phase in durations:
+            self.starts[phase] = t
+            t += durations[phase]
+        self.duration_s = t
+
+    def phase_at(self, t_s: float) -> Phase:
+        """The phase at time ``t_s`` (s from the start of the approach)."""
+        for phase in reversed(list(self.durations)):
+            if t_s >= self.starts[phase]:
+                return phase if t_s < self.starts[phase] + self.durations[phase] else Phase(phase + 1)
+        return Phase.APPROACH
+
+    def path_pose(self, s_m: float | np.ndarray) -> np.ndarray:
+        """Planned pose(s) at arc length(s) ``s_m`` (clamped to the path), shape (M, 4, 4)."""
+        return se3.interpolate(self.waypoints, self.s_m, s_m)
+
+    def reference(self, t_s: float) -> Reference:
+        """The reference pose and phase at ``t_s``."""
+        phases, poses, s = self.sample(np.array([t_s]))
+        return Reference(Phase(int(phases[0])), poses[0], float(s[0]))
+
+    def sample(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vectorised reference at many instants (one slerp per phase, not per instant).
+
+        Returns phases (M,) int, base_T_ref (M, 4, 4) and arc length s (M,) in m.
+        """
+        t = np.asarray(times_s, float)
+        phases = np.array([self.phase_at(x) for x in t], dtype=np.int64)
+        poses = np.tile(self.base_T_start, (len(t), 1, 1))
+        s = np.where(phases >= Phase.SCAN, self.length_m, 0.0)
+        segments = {Phase.APPROACH: (self.base_T_start, self.hover), Phase.DESCEND: (self.hover, self.waypoints[0]),
+                    Phase.SETTLE: (self.waypoints[0], self.waypoints[0]),
+                    Phase.LIFT: (self.waypoints[-1], self.lifted), Phase.RETRACT: (self.lifted, self.base_T_start)}
+        for phase, (a_T, b_T) in segments.items():
+            sel = phases == phase
+            if sel.any():
+                duration = self.durations[phase]
+                u = (t[sel] - self.starts[phase]) / duration if duration > 0 else np.ones(int(sel.sum()))
+                poses[sel] = se3.interpolate(np.stack([a_T, b_T]), np.array([0.0, 1.0]), minimum_jerk(u))
+        sel = phases == Phase.SCAN
+        if sel.any():
+            s[sel] = np.minimum(self.length_m, (t[sel] - self.starts[Phase.SCAN]) * self.params.scan_speed_m_s)
+            poses[sel] = self.path_pose(s[sel])
+        return phases, poses, s

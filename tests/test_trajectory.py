@@ -1,0 +1,72 @@
+"""Scan trajectory: phase timing, continuity, the reference speed along the path and input errors."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from acquisition.trajectory import Phase, ScanTrajectory, TrajectoryError, TrajectoryParams, minimum_jerk
+from pipeline import se3
+
+
+def _path(n=6, length=0.05):
+    s = np.linspace(0, length, n)
+    poses = np.stack([se3.make(Rotation.from_rotvec([0.0, 0.3 * k / n, 0.0]).as_matrix(), (0.5 + x, 0.0, 0.75))
+                      for k, x in enumerate(s)])
+    return poses, s
+
+
+def test_phases_follow_their_durations():
+    poses, s = _path()
+    p = TrajectoryParams(scan_speed_m_s=0.01, approach_height_m=0.03, approach_duration_s=1.0, descend_speed_m_s=0.015,
+                         settle_s=0.5, lift_height_m=0.02, lift_speed_m_s=0.02, retract_duration_s=1.5)
+    traj = ScanTrajectory(poses, s, se3.make(translation=(0.4, 0.0, 0.5)), p)
+    assert traj.durations[Phase.DESCEND] == pytest.approx(2.0)
+    assert traj.durations[Phase.SCAN] == pytest.approx(5.0)
+    assert traj.duration_s == pytest.approx(1 + 2 + 0.5 + 5 + 1 + 1.5)
+    expected = [(0.0, Phase.APPROACH), (0.99, Phase.APPROACH), (1.01, Phase.DESCEND), (3.2, Phase.SETTLE),
+                (3.6, Phase.SCAN), (8.49, Phase.SCAN), (8.6, Phase.LIFT), (9.6, Phase.RETRACT), (11.1, Phase.DONE)]
+    for t, phase in expected:
+        assert traj.phase_at(t) == phase, t
+    # the hover pose is 3 cm back along waypoint 0's probe axis
+    hover = traj.reference(1.0).base_T_ref
+    assert hover[:3, 3] == pytest.approx(poses[0][:3, 3] - 0.03 * poses[0][:3, 2])
+    assert traj.reference(3.0).base_T_ref == pytest.approx(poses[0], abs=1e-9)
+    assert traj.reference(11.5).base_T_ref == pytest.approx(traj.base_T_start)
+
+
+def test_scan_advances_at_the_scan_speed_and_interpolates():
+    poses, s = _path()
+    traj = ScanTrajectory(poses, s, poses[0], TrajectoryParams(scan_speed_m_s=0.01))
+    t0 = traj.starts[Phase.SCAN]
+    r1, r2 = traj.reference(t0 + 1.0), traj.reference(t0 + 1.5)
+    assert r2.s_m - r1.s_m == pytest.approx(0.005)
+    # midway between waypoints 1 and 2: position linear, rotation halfway (slerp about a fixed axis)
+    mid = traj.reference(t0 + (s[1] + s[2]) / 2 / 0.01)
+    assert mid.base_T_ref[:3, 3] == pytest.approx((poses[1][:3, 3] + poses[2][:3, 3]) / 2)
+    angle = Rotation.from_matrix(mid.base_T_ref[:3, :3]).as_rotvec()[1]
+    assert angle == pytest.approx(0.3 * 1.5 / 6)
+
+
+def test_reference_is_continuous():
+    poses, s = _path()
+    traj = ScanTrajectory(poses, s, se3.make(translation=(0.3, 0.1, 0.4)), TrajectoryParams())
+    dt = 1e-3
+    t = np.arange(0, traj.duration_s + 1, dt)
+    phases, refs, s_ref = traj.sample(t)
+    step = np.linalg.norm(np.diff(refs[:, :3, 3], axis=0), axis=1)
+    # the fastest segments are approach and retract: minimum-jerk peak speed 15/8 * distance / duration
+    distance = max(np.linalg.norm(traj.hover[:3, 3] - traj.base_T_start[:3, 3]),
+                   np.linalg.norm(traj.lifted[:3, 3] - traj.base_T_start[:3, 3]))
+    assert step.max() <= 15 / 8 * distance / traj.params.approach_duration_s * dt * 1.001
+    assert np.all(np.diff(phases) >= 0) and np.all(np.diff(s_ref) >= -1e-15)
+    one = traj.reference(t[5000])
+    assert one.base_T_ref == pytest.approx(refs[5000]) and one.phase == phases[5000]
+    assert minimum_jerk(0.0) == 0 and minimum_jerk(1.0) == 1 and minimum_jerk(0.5) == pytest.approx(0.5)
+
+
+def test_bad_paths_are_refused():
+    poses, s = _path()
+    with pytest.raises(TrajectoryError, match="waypoint 3"):
+        ScanTrajectory(poses, np.array([0, 0.01, 0.02, 0.02, 0.03, 0.04]), poses[0], TrajectoryParams())
+    with pytest.raises(TrajectoryError, match="at least 2"):
+        ScanTrajectory(poses[:1], s[:1], poses[0], TrajectoryParams())
