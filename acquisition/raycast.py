@@ -1,0 +1,143 @@
+"""Ray casting on a triangle surface: Embree (open3d) finds the hit triangle, float64 refines the hit.
+
+open3d's :class:`open3d.t.geometry.RaycastingScene` (Embree) casts millions of rays per second but works
+in float32, so each hit is solved again in float64 with the exact Möller–Trumbore ray/triangle test on
+the triangle Embree reported (Möller & Trumbore 1997, the test the paper used). The hit point then lies
+on that triangle's plane to float64 precision, and the normal comes from the triangle's vertices (not
+interpolated), as in the paper.
+
+Normals point INTO the tissue: against the outward face normal of an outward-oriented surface, which
+is the direction of the probe's z axis on the skin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from pipeline.errors import InputError
+
+_INVALID_ID = o3d.t.geometry.RaycastingScene.INVALID_ID
+
+
+class SurfaceError(InputError):
+    """A surface mesh cannot be ray cast (empty, non-finite, bad indices); the message says why."""
+
+
+@dataclass(frozen=True, eq=False)
+class RayHits:
+    """Result of casting N rays.
+
+    Attributes
+    ----------
+    hit : (N,) bool, the ray met the surface.
+    distance_m : (N,) float64, ray parameter of the hit (metres for unit directions); inf on a miss.
+    points_m : (N, 3) float64 hit points; NaN on a miss.
+    triangle : (N,) int64 index into the mesh's faces of the hit triangle; -1 on a miss.
+    normal_in : (N, 3) float64 unit normal of the hit triangle pointing into the tissue
+        (minus the outward face normal); NaN on a miss.
+    """
+
+    hit: np.ndarray
+    distance_m: np.ndarray
+    points_m: np.ndarray
+    triangle: np.ndarray
+    normal_in: np.ndarray
+
+
+class SurfaceRaycaster:
+    """Cast rays onto a triangle mesh (vertices in metres, faces outward-oriented).
+
+    Parameters
+    ----------
+    vertices_m : (V, 3) float vertex positions.
+    faces : (F, 3) int vertex indices, counter-clockwise seen from outside (outward normals).
+
+    Zero-area triangles cannot be hit meaningfully (their normal is undefined) and are left out of the
+    scene; reported triangle indices always refer to the original ``faces``.
+    """
+
+    def __init__(self, vertices_m: np.ndarray, faces: np.ndarray):
+        vertices = np.asarray(vertices_m, dtype=np.float64)
+        faces = np.asarray(faces)
+        if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
+            raise SurfaceError(f"surface vertices must be a non-empty (V, 3) array, got shape {vertices.shape}")
+        if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+            raise SurfaceError(f"surface faces must be a non-empty (F, 3) array of vertex indices, "
+                               f"got shape {faces.shape}; the mesh has no triangles")
+        if not np.isfinite(vertices).all():
+            raise SurfaceError("surface vertices contain NaN or inf; repair the mesh before planning")
+        if not np.issubdtype(faces.dtype, np.integer) or faces.min() < 0 or faces.max() >= len(vertices):
+            raise SurfaceError(f"surface faces must be integer indices in [0, {len(vertices) - 1}]")
+        self.vertices_m = vertices
+        self.faces = faces.astype(np.int64)
+        a, b, c = (vertices[self.faces[:, k]] for k in range(3))
+        cross = np.cross(b - a, c - a)
+        area2 = np.linalg.norm(cross, axis=1)
+        scale = np.ptp(vertices, axis=0).max()
+        usable = area2 > (1e-12 * scale) ** 2
+        if not usable.any():
+            raise SurfaceError("every surface triangle has zero area; the mesh is degenerate")
+        self._scene_faces = np.flatnonzero(usable)
+        self.outward_normals = np.full_like(cross, np.nan)
+        self.outward_normals[usable] = cross[usable] / area2[usable, None]
+        # Embree runs in float32: shift to the mesh centre so float32 keeps the most digits near it.
+        self._centre = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor((vertices - self._centre).astype(np.float32)),
+                                  o3d.core.Tensor(self.faces[self._scene_faces].astype(np.uint32)))
+
+    def cast(self, origins_m: np.ndarray, directions: np.ndarray) -> RayHits:
+        """First intersection of each ray ``origin + t * direction`` (t > 0) with the surface.
+
+        Parameters
+        ----------
+        origins_m : (N, 3) ray origins.
+        directions : (N, 3) or (3,) ray directions (normalised here).
+        """
+        origins = np.atleast_2d(np.asarray(origins_m, dtype=np.float64))
+        directions = np.broadcast_to(np.asarray(directions, dtype=np.float64), origins.shape)
+        norms = np.linalg.norm(directions, axis=1)
+        if not (np.isfinite(origins).all() and np.isfinite(directions).all()) or (norms == 0).any():
+            raise InputError("ray origins and directions must be finite, with non-zero directions")
+        directions = directions / norms[:, None]
+        rays = np.concatenate([origins - self._centre, directions], axis=1).astype(np.float32)
+        found = self._scene.cast_rays(o3d.core.Tensor(rays))
+        ids = found["primitive_ids"].numpy()
+        hit = ids != _INVALID_ID
+        triangle = np.full(len(origins), -1, dtype=np.int64)
+        triangle[hit] = self._scene_faces[ids[hit].astype(np.int64)]
+        distance = np.full(len(origins), np.inf)
+        points = np.full(origins.shape, np.nan)
+        normal_in = np.full(origins.shape, np.nan)
+        if hit.any():
+            t = moller_trumbore(origins[hit], directions[hit], *self.triangle_vertices(triangle[hit]))
+            # A grazing ray (parallel to the triangle's plane) has no stable plane solve: keep Embree's t.
+            grazing = np.abs(np.einsum("ij,ij->i", directions[hit], self.outward_normals[triangle[hit]])) < 1e-6
+            t = np.where(grazing | ~np.isfinite(t), found["t_hit"].numpy()[hit].astype(np.float64), t)
+            distance[hit] = t
+            points[hit] = origins[hit] + t[:, None] * directions[hit]
+            normal_in[hit] = -self.outward_normals[triangle[hit]]
+        return RayHits(hit=hit, distance_m=distance, points_m=points, triangle=triangle, normal_in=normal_in)
+
+    def triangle_vertices(self, triangle: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The three vertices (each (N, 3)) of the triangles with indices ``triangle`` (N,)."""
+        f = self.faces[triangle]
+        return self.vertices_m[f[:, 0]], self.vertices_m[f[:, 1]], self.vertices_m[f[:, 2]]
+
+
+def moller_trumbore(origins: np.ndarray, directions: np.ndarray, a: np.ndarray, b: np.ndarray,
+                    c: np.ndarray) -> np.ndarray:
+    """Ray parameter t of each ray's intersection with the plane of triangle (a, b, c), in float64.
+
+    The Möller–Trumbore solve (all arrays (N, 3)); the barycentric bounds are not enforced, because the
+    triangle is already known to be hit and Embree's float32 test may land a hair outside its edges.
+    """
+    e1, e2 = b - a, c - a
+    p = np.cross(directions, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    q = np.cross(origins - a, e1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.einsum("ij,ij->i", e2, q) / det
