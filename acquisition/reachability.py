@@ -1,0 +1,115 @@
+"""Check a planned path against the robot BEFORE it moves: every waypoint reachable, within joint limits.
+
+Inverse kinematics by damped least squares on pinocchio's frame Jacobian (local frame), warm-started
+from the previous waypoint's solution so the whole path is one continuous joint-space branch (the
+arm has 7 joints for a 6-DoF pose; the redundancy is resolved by the minimum-norm step). Joint limits are enforced while iterating (clamped, with a margin); a waypoint is refused when
+
+- the pose cannot be reached (residual above the tolerance after the iterations), or
+- reaching it needs a joint within ``limit_margin_rad`` of its limit.
+
+The error names the waypoint (index, arc length, position) and the reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from pipeline.errors import InputError
+from pipeline.params import param
+
+
+class ReachabilityError(InputError):
+    """A waypoint is out of reach or past a joint limit; the message names the waypoint and the fix."""
+
+
+@dataclass(frozen=True)
+class ReachabilityParams:
+    """Inverse-kinematics settings of the pre-scan reachability check."""
+
+    position_tolerance_m: float = param(1e-4, lo=1e-7, hi=0.01, doc="accepted position residual, m")
+    rotation_tolerance_rad: float = param(1e-3, lo=1e-6, hi=0.1, doc="accepted rotation residual, rad")
+    limit_margin_rad: float = param(0.02, lo=0.0, hi=0.5, doc="required distance from every joint limit, rad")
+    damping: float = param(0.05, lo=1e-6, hi=10.0, doc="damped-least-squares damping (m, rad scale)")
+    iterations: int = param(200, lo=1, hi=10000, doc="largest number of IK iterations per waypoint")
+    check_offsets_m: tuple[float, ...] = param((0.0,), lo=-0.3, hi=0.3,
+                                               doc="also check each waypoint moved by these distances along its "
+                                                   "probe axis (e.g. the servo's bound), m")
+
+
+@dataclass(frozen=True)
+class IKResult:
+    q: np.ndarray
+    position_error_m: float
+    rotation_error_rad: float
+    converged: bool
+
+
+def solve_ik(model: pin.Model, data: pin.Data, frame_id: int, base_T_target: np.ndarray, q_start: np.ndarray,
+             params: ReachabilityParams, respect_limits: bool = True) -> IKResult:
+    """Joint positions placing frame ``frame_id`` at ``base_T_target`` (4x4), starting from ``q_start``;
+    ``respect_limits=False`` ignores the joint limits (to tell "out of reach" from "past a limit")."""
+    target = pin.SE3(base_T_target[:3, :3], base_T_target[:3, 3])
+    lo = model.lowerPositionLimit + params.limit_margin_rad if respect_limits else np.full(model.nq, -np.inf)
+    hi = model.upperPositionLimit - params.limit_margin_rad if respect_limits else np.full(model.nq, np.inf)
+    q = np.clip(np.asarray(q_start, float).copy(), lo, hi)
+    eye = np.eye(6)
+    for _ in range(params.iterations):
+        pin.forwardKinematics(model, data, q)
+        current = pin.updateFramePlacement(model, data, frame_id)
+        err = pin.log6(current.actInv(target)).vector
+        if np.linalg.norm(err[:3]) < params.position_tolerance_m and np.linalg.norm(err[3:]) < params.rotation_tolerance_rad:
+            break
+        # d err / dq = -Jlog6(target^-1 current) J_local (pinocchio's IK example); step against it
+        J = pin.Jlog6(target.actInv(current)) @ pin.computeFrameJacobian(model, data, q, frame_id, pin.LOCAL)
+        JJt = J @ J.T + params.damping**2 * eye
+        dq = J.T @ np.linalg.solve(JJt, err)
+        q = np.clip(pin.integrate(model, q, dq), lo, hi)
+    pin.forwardKinematics(model, data, q)
+    current = pin.updateFramePlacement(model, data, frame_id)
+    err = pin.log6(current.actInv(target)).vector
+    pos, rot = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
+    return IKResult(q=q, position_error_m=pos, rotation_error_rad=rot,
+                    converged=pos < params.position_tolerance_m and rot < params.rotation_tolerance_rad)
+
+
+def check_path(model: pin.Model, data: pin.Data, frame_id: int, waypoints: np.ndarray, s_m: np.ndarray,
+               q_start: np.ndarray, params: ReachabilityParams) -> np.ndarray:
+    """Joint solutions (N, nq) for every waypoint (N, 4, 4); raises :class:`ReachabilityError` naming the
+    first waypoint that is out of reach or needs a joint past its limit (minus the margin)."""
+    solutions = []
+    q = np.asarray(q_start, float)
+    for i, base_T_probe in enumerate(waypoints):
+        for offset in params.check_offsets_m:
+            target = base_T_probe.copy()
+            target[:3, 3] += offset * base_T_probe[:3, 2]
+            result = solve_ik(model, data, frame_id, target, q, params)
+            if not result.converged:
+                where = (f"waypoint {i} (s = {s_m[i] * 1e3:.1f} mm, position "
+                         f"{np.array2string(target[:3, 3], precision=3)} m"
+                         + (f", moved {offset * 1e3:+.1f} mm along the probe axis" if offset else "") + ")")
+                free = solve_ik(model, data, frame_id, target, q, params, respect_limits=False)
+                near = _near_limit(model, result.q, params.limit_margin_rad) if free.converged else None
+                reason = (f"it needs joint {near} past its limit" if near else
+                          f"it is out of the robot's reach (residual {result.position_error_m * 1e3:.1f} mm, "
+                          f"{np.rad2deg(result.rotation_error_rad):.1f} deg)")
+                raise ReachabilityError(f"{where}: {reason}; move the phantom/patient within reach or replan "
+                                        f"the path (the robot has not moved)")
+            if offset == params.check_offsets_m[0]:
+                q_next = result.q
+        solutions.append(q_next)
+        q = q_next
+    return np.array(solutions)
+
+
+def _near_limit(model: pin.Model, q: np.ndarray, margin: float) -> str | None:
+    """Name of the first joint at (within 1e-9 of) its margin-reduced limit, or None."""
+    lo = model.lowerPositionLimit + margin
+    hi = model.upperPositionLimit - margin
+    at = np.flatnonzero((q <= lo + 1e-9) | (q >= hi - 1e-9))
+    if not len(at):
+        return None
+    k = int(at[0])
+    return f"{model.names[k + 1]} (q = {np.rad2deg(q[k]):.1f} deg, limit ±{np.rad2deg(model.upperPositionLimit[k]):.0f} deg)"

@@ -1,0 +1,61 @@
+"""Pre-scan reachability: IK on the robot model finds reachable paths and names the bad waypoint."""
+
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from acquisition.reachability import ReachabilityError, ReachabilityParams, check_path, solve_ik
+
+URDF = Path(__file__).resolve().parents[1] / "data" / "robot" / "lbr_med7_r800.urdf"
+Q_ELBOW_SIDE = np.array([-0.76, 1.06, -1.88, 1.6, -1.04, 1.86, 2.46])
+
+
+@pytest.fixture(scope="module")
+def robot():
+    model = pin.buildModelFromUrdf(str(URDF))
+    return model, model.createData(), model.getFrameId("probe")
+
+
+def _fk(robot, q):
+    model, data, fid = robot
+    pin.forwardKinematics(model, data, q)
+    return pin.updateFramePlacement(model, data, fid).homogeneous.copy()
+
+
+def test_path_generated_by_forward_kinematics_is_reachable(robot):
+    model, data, fid = robot
+    qs = Q_ELBOW_SIDE + np.linspace(0, 1, 6)[:, None] * np.array([0.2, -0.1, 0.1, 0.15, 0.0, -0.1, 0.2])
+    waypoints = np.stack([_fk(robot, q) for q in qs])
+    s = np.r_[0, np.cumsum(np.linalg.norm(np.diff(waypoints[:, :3, 3], axis=0), axis=1))]
+    params = ReachabilityParams(check_offsets_m=(0.0, -0.02, 0.02))
+    solutions = check_path(model, data, fid, waypoints, s, Q_ELBOW_SIDE, params)
+    for q, target in zip(solutions, waypoints):
+        reached = _fk(robot, q)
+        assert np.linalg.norm(reached[:3, 3] - target[:3, 3]) < params.position_tolerance_m
+        assert np.all(q >= model.lowerPositionLimit) and np.all(q <= model.upperPositionLimit)
+
+
+def test_waypoint_out_of_reach_is_named(robot):
+    model, data, fid = robot
+    waypoints = np.stack([_fk(robot, Q_ELBOW_SIDE)] * 3)
+    waypoints[2, :3, 3] = (1.4, 0.0, 0.7)   # 1.4 m from the base: beyond the 0.8 m arm + tool
+    s = np.array([0.0, 0.01, 0.02])
+    with pytest.raises(ReachabilityError, match=r"waypoint 2 \(s = 20.0 mm.*out of the robot's reach"):
+        check_path(model, data, fid, waypoints, s, Q_ELBOW_SIDE, ReachabilityParams())
+
+
+def test_waypoint_past_a_joint_limit_is_named(robot):
+    model, data, fid = robot
+    limited = model.copy()
+    limited.lowerPositionLimit[0], limited.upperPositionLimit[0] = -0.9, -0.6  # A1 within [-52, -34] deg
+    target = _fk(robot, Q_ELBOW_SIDE)
+    ok = solve_ik(limited, limited.createData(), fid, target, Q_ELBOW_SIDE, ReachabilityParams())
+    assert ok.converged
+    # the same pose turned 90 deg about the base axis needs A1 far outside that range
+    Rz = np.eye(4)
+    Rz[:2, :2] = [[0, -1], [1, 0]]
+    with pytest.raises(ReachabilityError, match=r"waypoint 1 .*joint A1"):
+        check_path(limited, limited.createData(), fid, np.stack([target, Rz @ target]), np.array([0, 0.5]),
+                   Q_ELBOW_SIDE, ReachabilityParams())
