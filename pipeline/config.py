@@ -10,7 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.params import build, load_toml, param
+from acquisition.placement import PlacementParams
+from acquisition.planning import PlanParams
+from pipeline.params import build, load_toml, param, section
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 DEFAULT_CONFIG = DATA_DIR / "configs" / "default.toml"
@@ -21,6 +23,8 @@ class RunConfig:
     """Everything a run needs; sections are added by the stages."""
 
     seed: int = param(0, lo=0, hi=2**63 - 1, doc="seed of every numpy.random.Generator in the run")
+    plan: PlanParams = section(PlanParams)
+    placement: PlacementParams = section(PlacementParams)
 
 
 def load_config(path: str | Path | None = None) -> RunConfig:
