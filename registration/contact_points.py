@@ -1,0 +1,116 @@
+"""What the ultrasound knows of the skin: where the probe face touched it, in the robot base frame.
+
+A scan line couples when the top of its confidence map is confident (the face is on the skin, not in
+air). Its face point — from the tracked ``base_T_probe`` and the calibration ``probe_T_image`` — lies on
+the *compressed* skin; shifted back along the probe axis by the measured indentation, it lies on the
+rest (undeformed) skin that the MRI saw. Scans that record no indentation give the face points as they
+are, and the result says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.store.scan import Scan
+
+INDENTATION_FIELDS = ("indentation", "indentation_m")  # /frames/<name>: (N,) per frame or (N, W) per line, m
+
+
+class ContactError(InputError):
+    """The scan cannot give contact points (no confidence maps, mis-shaped fields, nothing coupled)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ContactPoints:
+    """Skin points seen by the probe, in the base frame.
+
+    points_m (N, 3): rest-skin points; probe_axis (N, 3): unit probe z (into tissue) at each point;
+    frame (N,), line (N,): the frame and scan line each came from; indentation_m (N,): the shift applied;
+    indentation_source: ``"line"``, ``"frame"`` or ``"none"``; coupled_fraction: coupled lines / all lines.
+    """
+
+    points_m: np.ndarray
+    probe_axis: np.ndarray
+    frame: np.ndarray
+    line: np.ndarray
+    indentation_m: np.ndarray
+    indentation_source: str
+    coupled_fraction: float
+
+    def __len__(self) -> int:
+        return len(self.points_m)
+
+
+def face_points(probe_T_image: np.ndarray, columns: int) -> np.ndarray:
+    """Probe-frame point (W, 3) where each image column's scan line leaves the transducer face (z = 0)."""
+    T = np.asarray(probe_T_image, float)
+    if abs(T[2, 1]) < 1e-12:
+        raise ContactError("probe_T_image maps image rows to no depth (its [2, 1] entry is 0); pass the "
+                           "calibration that maps rows along the probe's z axis")
+    c = np.arange(columns, dtype=float)
+    row_at_face = -(T[2, 0] * c + T[2, 3]) / T[2, 1]
+    pixels = np.stack([c, row_at_face, np.zeros(columns), np.ones(columns)], axis=1)
+    return (pixels @ T.T)[:, :3]
+
+
+def line_coupling(confidence: np.ndarray, probe_T_image: np.ndarray, top_depth_m: float,
+                  threshold: float) -> np.ndarray:
+    """Which scan lines touch the skin: mean confidence of the rows within ``top_depth_m`` of the face,
+    per column, above ``threshold``. ``confidence`` (N, H, W) in [0, 1]; returns (N, W) bool."""
+    if confidence.ndim != 3:
+        raise ContactError(f"/frames/confidence must be (frames, rows, columns), got shape {confidence.shape}")
+    row_pitch_m = float(np.linalg.norm(np.asarray(probe_T_image, float)[:3, 1]))
+    rows = int(np.clip(np.ceil(top_depth_m / row_pitch_m), 1, confidence.shape[1]))
+    return confidence[:, :rows, :].mean(axis=1) > threshold
+
+
+def measured_indentation(frames: dict[str, np.ndarray], n_frames: int, columns: int) -> tuple[np.ndarray, str]:
+    """Indentation per frame and line (N, W) metres from ``/frames/indentation`` and its source:
+    ``"line"`` (stored per line), ``"frame"`` (one per frame, used for every line), ``"none"`` (zeros)."""
+    for name in INDENTATION_FIELDS:
+        if name in frames:
+            d = np.asarray(frames[name], float)
+            if d.shape == (n_frames,):
+                return np.repeat(d[:, None], columns, axis=1), "frame"
+            if d.shape == (n_frames, columns):
+                return d, "line"
+            raise ContactError(f"/frames/{name} has shape {d.shape}; expected ({n_frames},) per frame or "
+                               f"({n_frames}, {columns}) per scan line, in metres")
+    return np.zeros((n_frames, columns)), "none"
+
+
+def contact_points(scan: Scan, top_depth_m: float = 0.003, threshold: float = 0.5, line_stride: int = 1,
+                   correct_indentation: bool = True) -> ContactPoints:
+    """Rest-skin points of every coupled scan line of ``scan`` (base frame, metres).
+
+    Parameters
+    ----------
+    scan : a scan read by :func:`pipeline.store.scan.read_scan`; needs ``/frames/confidence``.
+    top_depth_m : depth of the band under the face whose mean confidence decides coupling, m.
+    threshold : mean confidence above which a line is coupled.
+    line_stride : use every ``line_stride``-th scan line (the face is sampled finer than ICP needs).
+    correct_indentation : shift each point back along the probe axis by the measured indentation.
+    """
+    if "confidence" not in scan.frames:
+        raise ContactError(f"{scan.path}: no /frames/confidence; registration needs the confidence maps to "
+                           f"tell which scan lines touched the skin (rerun `rbus scan`)")
+    confidence = scan.frames["confidence"]
+    n, _, columns = confidence.shape
+    coupled = line_coupling(confidence, scan.probe_T_image, top_depth_m, threshold)
+    keep = np.zeros(columns, bool)
+    keep[::line_stride] = True
+    coupled &= keep[None, :]
+    depth, source = measured_indentation(scan.frames, n, columns)
+    if not correct_indentation:
+        depth, source = np.zeros_like(depth), "none"
+    frame, line = np.nonzero(coupled)
+    probe_points = face_points(scan.probe_T_image, columns)[line]
+    probe_points[:, 2] -= depth[frame, line]
+    base_T_probe = scan.base_T_probe[frame]
+    points = np.einsum("nij,nj->ni", base_T_probe[:, :3, :3], probe_points) + base_T_probe[:, :3, 3]
+    return ContactPoints(points_m=points, probe_axis=base_T_probe[:, :3, 2], frame=frame, line=line,
+                         indentation_m=depth[frame, line], indentation_source=source,
+                         coupled_fraction=float(coupled.sum() / max(1, keep.sum() * n)))

@@ -1,0 +1,144 @@
+"""The registration of a scan to the MRI skin: contact points -> rigid ICP -> observability check, and its
+evaluation against simulation truth where there is some.
+
+When the contact points cannot fix all six degrees of freedom, the result says so and which directions,
+and the estimate keeps the assumed pose in those directions (too few points: the assumed pose entirely)
+instead of reporting whatever ICP slid to along them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline import se3
+from pipeline.params import param
+from pipeline.store.scan import Scan
+from registration import metrics, observability, rigid
+from registration.contact_points import ContactError, ContactPoints, contact_points
+from registration.skin_target import SkinTarget
+
+
+@dataclass(frozen=True)
+class RegisterParams:
+    """Parameters of ``rbus register`` (config section ``[register]``), SI units."""
+
+    start: str = param("auto", choices=("auto", "assumed", "global"),
+                       doc="initial alignment: the assumed base_T_phantom, a global FPFH+RANSAC one, or auto")
+    schedule_m: tuple[float, ...] = param((0.03, 0.015, 0.008, 0.004, 0.002), lo=1e-4, hi=0.2,
+                                          doc="ICP correspondence distances, coarse to fine, m")
+    kernel: str = param("tukey", choices=("tukey", "huber", "none"), doc="robust ICP kernel")
+    kernel_ratio: float = param(0.5, lo=0.05, hi=5.0, doc="kernel scale / correspondence distance")
+    max_iterations: int = param(30, lo=1, hi=1000, doc="ICP iterations per schedule stage")
+    min_fitness: float = param(0.9, lo=0.0, hi=1.0, doc="auto start: below this fitness try the global start")
+    target_spacing_m: float = param(0.001, lo=1e-4, hi=0.01, doc="spacing of the sampled MRI skin target, m")
+    voxel_m: float = param(0.001, lo=0.0, hi=0.01, doc="voxel size the contact points are thinned to, m (0: none)")
+    top_depth_m: float = param(0.003, lo=1e-4, hi=0.05, doc="confidence band under the face that decides coupling, m")
+    coupling_threshold: float = param(0.5, lo=0.0, hi=1.0, doc="mean band confidence above which a line is coupled")
+    line_stride: int = param(4, lo=1, hi=256, doc="use every n-th scan line")
+    correct_indentation: bool = param(True, doc="shift contact points back by the measured indentation")
+    min_points: int = param(50, lo=6, hi=10**7, doc="fewer contact points than this is under-constrained")
+    min_eigenvalue: float = param(5e-4, lo=0.0, hi=1.0, doc="normalised Hessian eigenvalue below which a direction is free")
+    success_translation_m: float = param(0.0005, lo=0.0, hi=0.1, doc="success: pose translation error below, m")
+    success_rotation_deg: float = param(0.5, lo=0.0, hi=90.0, doc="success: pose rotation error below, deg")
+    success_tre_m: float = param(0.001, lo=0.0, hi=0.1, doc="success: lesion TRE below, m")
+    montecarlo_trials: int = param(100, lo=1, hi=100000, doc="random initial errors in the Monte Carlo")
+    montecarlo_translation_m: float = param(0.01, lo=0.0, hi=0.2, doc="Monte Carlo: largest initial translation, m")
+    montecarlo_rotation_deg: float = param(10.0, lo=0.0, hi=90.0, doc="Monte Carlo: largest initial rotation, deg")
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """mri_T_base (4, 4): the result (phantom = MRI coordinates); icp: the unrestricted ICP result;
+    observability: at the ICP estimate; contacts: the (thinned) contact points used;
+    assumed_mri_T_base: the start, or None."""
+
+    mri_T_base: np.ndarray
+    icp: rigid.RigidResult
+    observability: observability.Observability
+    contacts: ContactPoints
+    assumed_mri_T_base: np.ndarray | None
+
+    @property
+    def status(self) -> str:
+        return "registered" if self.observability.constrained else "under-constrained"
+
+
+def thin(contacts: ContactPoints, voxel_m: float) -> ContactPoints:
+    """Keep one contact point per ``voxel_m`` cube (the first); 0 keeps all."""
+    if voxel_m <= 0 or not len(contacts):
+        return contacts
+    keys = np.floor(contacts.points_m / voxel_m).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    keep = np.sort(first)
+    return ContactPoints(contacts.points_m[keep], contacts.probe_axis[keep], contacts.frame[keep], contacts.line[keep],
+                         contacts.indentation_m[keep], contacts.indentation_source, contacts.coupled_fraction)
+
+
+def register_contacts(contacts: ContactPoints, target: SkinTarget, assumed_mri_T_base: np.ndarray | None,
+                      params: RegisterParams = RegisterParams(), seed: int = 0) -> Registration:
+    """Register contact points (base frame) to the skin target; see the module docstring."""
+    if len(contacts) < 6:
+        if assumed_mri_T_base is None:
+            raise ContactError(f"only {len(contacts)} coupled contact points and no assumed base_T_phantom: "
+                               f"nothing to register; scan with the probe coupled to the skin")
+        obs = observability.analyse(contacts.points_m, -contacts.probe_axis, params.min_points, params.min_eigenvalue)
+        icp = rigid.RigidResult(np.asarray(assumed_mri_T_base, float), 0.0, float("nan"), params.schedule_m[-1], "assumed")
+        return Registration(icp.mri_T_base, icp, obs, contacts, assumed_mri_T_base)
+    icp = rigid.register_rigid(contacts.points_m, -contacts.probe_axis, target, assumed_mri_T_base, params.start,
+                               params.schedule_m, params.kernel, params.kernel_ratio, params.max_iterations,
+                               params.min_fitness, seed)
+    _, normals = target.closest(se3.apply(icp.mri_T_base, contacts.points_m))
+    obs = observability.analyse(contacts.points_m, normals @ icp.mri_T_base[:3, :3], params.min_points,
+                                params.min_eigenvalue)
+    result = icp.mri_T_base
+    if not obs.constrained and assumed_mri_T_base is not None:
+        result = (np.asarray(assumed_mri_T_base, float) if obs.n_points < params.min_points
+                  else observability.restrict_update(icp.mri_T_base, assumed_mri_T_base, obs))
+    return Registration(result, icp, obs, contacts, assumed_mri_T_base)
+
+
+def register_scan(scan: Scan, target: SkinTarget, assumed_mri_T_base: np.ndarray | None,
+                  params: RegisterParams = RegisterParams(), seed: int = 0) -> Registration:
+    """Contact points of ``scan`` (thinned) registered to ``target``."""
+    contacts = contact_points(scan, params.top_depth_m, params.coupling_threshold, params.line_stride,
+                              params.correct_indentation)
+    return register_contacts(thin(contacts, params.voxel_m), target, assumed_mri_T_base, params, seed)
+
+
+def evaluate(registration: Registration, target: SkinTarget, true_base_T_phantom: np.ndarray | None = None,
+             landmarks_m: dict[str, np.ndarray] | None = None, params: RegisterParams = RegisterParams()) -> dict:
+    """The figures of a registration (report units: mm, deg). Keys whose truth is missing are absent and
+    listed under ``unavailable`` with the reason."""
+    reg = registration
+    out = {"status": reg.status, "mri_T_base": reg.mri_T_base.tolist(), "start": reg.icp.start,
+           "icp": {"fitness": reg.icp.fitness, "inlier_rmse_mm": 1e3 * reg.icp.inlier_rmse_m,
+                   "correspondence_mm": 1e3 * reg.icp.correspondence_m},
+           "contact_points": {"n": len(reg.contacts), "indentation": reg.contacts.indentation_source,
+                              "coupled_fraction": reg.contacts.coupled_fraction,
+                              "indentation_mean_mm": float(1e3 * np.mean(reg.contacts.indentation_m)) if len(reg.contacts) else None},
+           "observability": reg.observability.to_dict(), "unavailable": {}}
+    if len(reg.contacts):
+        out["surface_distance_after"] = metrics.surface_distances_mm(reg.contacts.points_m, reg.mri_T_base, target)
+        if reg.assumed_mri_T_base is not None:
+            out["surface_distance_before"] = metrics.surface_distances_mm(reg.contacts.points_m, reg.assumed_mri_T_base, target)
+    if true_base_T_phantom is None:
+        why = "no simulation truth (/ground_truth/base_T_phantom) in the scan"
+        for key in ("pose_error", "initial_pose_error", "tre_mm", "success"):
+            out["unavailable"][key] = why
+        return out
+    out["pose_error"] = metrics.pose_error(reg.mri_T_base, true_base_T_phantom)
+    if reg.assumed_mri_T_base is not None:
+        out["initial_pose_error"] = metrics.pose_error(reg.assumed_mri_T_base, true_base_T_phantom)
+    if landmarks_m:
+        tre = metrics.target_registration_errors_mm(reg.mri_T_base, true_base_T_phantom, landmarks_m)
+        out["tre_mm"] = {name: {"kind": metrics.landmark_kind(name), "tre_mm": v} for name, v in tre.items()}
+    else:
+        out["unavailable"]["tre_mm"] = "no landmarks (lesion centroids, fiducials) given; pass --tissue with the tissue model"
+    lesion_tre = [v["tre_mm"] for v in out.get("tre_mm", {}).values() if v["kind"] == "lesion"]
+    out["success"] = bool(reg.status == "registered"
+                          and out["pose_error"]["translation_mm"] <= 1e3 * params.success_translation_m
+                          and out["pose_error"]["rotation_deg"] <= params.success_rotation_deg
+                          and all(t <= 1e3 * params.success_tre_m for t in lesion_tre))
+    return out

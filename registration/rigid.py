@@ -1,0 +1,127 @@
+"""Rigid registration of skin contact points (base frame) to the MRI skin (phantom frame) with open3d.
+
+Start from the assumed ``base_T_phantom`` (the plan's) or from a global alignment (FPFH features +
+RANSAC), then refine by point-to-plane ICP with a robust kernel over a coarse-to-fine schedule of
+correspondence distances: far correspondences pull the estimate into the basin, near ones with a
+tight kernel fix it without being dragged by outliers (deformed or mis-coupled points).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from pipeline import se3
+from registration.skin_target import SkinTarget
+
+reg = o3d.pipelines.registration
+
+DEFAULT_SCHEDULE_M = (0.03, 0.015, 0.008, 0.004, 0.002)
+
+
+@dataclass(frozen=True, eq=False)
+class RigidResult:
+    """mri_T_base (4, 4); ICP fitness (inlier fraction) and inlier RMSE (m) at ``correspondence_m``;
+    ``start`` names the initial alignment used (``"assumed"`` or ``"global"``)."""
+
+    mri_T_base: np.ndarray
+    fitness: float
+    inlier_rmse_m: float
+    correspondence_m: float
+    start: str
+
+
+def point_cloud(points_m: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    """An open3d cloud of (N, 3) points with optional (N, 3) normals."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_m, float)))
+    if normals is not None:
+        cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, float))
+    return cloud
+
+
+def robust_kernel(name: str, scale_m: float):
+    """open3d robust loss: ``"tukey"``, ``"huber"`` or ``"none"`` (least squares), at scale ``scale_m``."""
+    if name == "tukey":
+        return reg.TukeyLoss(k=scale_m)
+    if name == "huber":
+        return reg.HuberLoss(k=scale_m)
+    if name == "none":
+        return reg.L2Loss()
+    raise ValueError(f"unknown robust kernel {name!r}; use 'tukey', 'huber' or 'none'")
+
+
+def refine_point_to_plane(source: o3d.geometry.PointCloud, target: SkinTarget, mri_T_base: np.ndarray,
+                          schedule_m: tuple[float, ...] = DEFAULT_SCHEDULE_M, kernel: str = "tukey",
+                          kernel_ratio: float = 0.5, max_iterations: int = 30) -> tuple[np.ndarray, object]:
+    """Point-to-plane ICP over the correspondence distances ``schedule_m`` (m, decreasing), each stage
+    with the robust ``kernel`` at ``kernel_ratio`` x the distance. Returns mri_T_base and the last
+    open3d result."""
+    T = np.asarray(mri_T_base, float)
+    result = None
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=max_iterations)
+    for distance in schedule_m:
+        estimation = reg.TransformationEstimationPointToPlane(robust_kernel(kernel, kernel_ratio * distance))
+        result = reg.registration_icp(source, target.cloud, distance, T, estimation, criteria)
+        T = np.asarray(result.transformation)
+    return T, result
+
+
+def point_to_point_icp(points_m: np.ndarray, target: SkinTarget, mri_T_base: np.ndarray,
+                       correspondence_m: float = 0.02, max_iterations: int = 100) -> RigidResult:
+    """Plain point-to-point ICP (least squares, one correspondence distance): the obvious alternative."""
+    result = reg.registration_icp(point_cloud(points_m), target.cloud, correspondence_m, np.asarray(mri_T_base, float),
+                                  reg.TransformationEstimationPointToPoint(),
+                                  reg.ICPConvergenceCriteria(1e-7, 1e-7, max_iterations))
+    return RigidResult(np.asarray(result.transformation), float(result.fitness), float(result.inlier_rmse),
+                       correspondence_m, "assumed")
+
+
+def global_alignment(points_m: np.ndarray, outward_normals: np.ndarray, target: SkinTarget,
+                     voxel_m: float = 0.004, seed: int = 0) -> np.ndarray:
+    """mri_T_base from FPFH feature matching + RANSAC, independent of any assumed pose."""
+    source = point_cloud(points_m, outward_normals).voxel_down_sample(voxel_m)
+    goal = target.cloud.voxel_down_sample(voxel_m)
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_m, max_nn=100)
+    source_features = reg.compute_fpfh_feature(source, search)
+    goal_features = reg.compute_fpfh_feature(goal, search)
+    o3d.utility.random.seed(int(seed) % 2**31)
+    result = reg.registration_ransac_based_on_feature_matching(
+        source, goal, source_features, goal_features, True, 2 * voxel_m,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(2 * voxel_m)],
+        reg.RANSACConvergenceCriteria(200_000, 0.999))
+    return np.asarray(result.transformation)
+
+
+def register_rigid(points_m: np.ndarray, outward_normals: np.ndarray, target: SkinTarget,
+                   assumed_mri_T_base: np.ndarray | None, start: str = "auto",
+                   schedule_m: tuple[float, ...] = DEFAULT_SCHEDULE_M, kernel: str = "tukey",
+                   kernel_ratio: float = 0.5, max_iterations: int = 30, min_fitness: float = 0.9,
+                   seed: int = 0) -> RigidResult:
+    """Register contact points (N, 3, base frame) to the skin target; returns mri_T_base.
+
+    ``start``: ``"assumed"`` refines from ``assumed_mri_T_base``; ``"global"`` from a global alignment;
+    ``"auto"`` from the assumed pose, falling back to the global start when the result's fitness at the
+    finest distance is below ``min_fitness`` (the assumed pose was too far), keeping the better of the two.
+    """
+    if start not in ("assumed", "global", "auto"):
+        raise ValueError(f"unknown registration start {start!r}; use 'assumed', 'global' or 'auto'")
+    if assumed_mri_T_base is None and start != "global":
+        start = "global"
+    source = point_cloud(points_m)
+    candidates = []
+    if start in ("assumed", "auto"):
+        candidates.append(("assumed", se3.check_rigid(assumed_mri_T_base, "assumed mri_T_base")))
+    if start == "global":
+        candidates.append(("global", global_alignment(points_m, outward_normals, target, seed=seed)))
+    results = []
+    for name, init in candidates:
+        T, last = refine_point_to_plane(source, target, init, schedule_m, kernel, kernel_ratio, max_iterations)
+        results.append(RigidResult(T, float(last.fitness), float(last.inlier_rmse), schedule_m[-1], name))
+    if start == "auto" and results[0].fitness < min_fitness:
+        init = global_alignment(points_m, outward_normals, target, seed=seed)
+        T, last = refine_point_to_plane(source, target, init, schedule_m, kernel, kernel_ratio, max_iterations)
+        results.append(RigidResult(T, float(last.fitness), float(last.inlier_rmse), schedule_m[-1], "global"))
+    return max(results, key=lambda r: (round(r.fitness, 3), -r.inlier_rmse_m))
