@@ -12,6 +12,7 @@ from pathlib import Path
 
 from acquisition.placement import PlacementParams
 from acquisition.planning import PlanParams
+from acquisition.ultrasound import UltrasoundParams
 from pipeline.params import build, load_toml, param, section
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
@@ -25,6 +26,7 @@ class RunConfig:
     seed: int = param(0, lo=0, hi=2**63 - 1, doc="seed of every numpy.random.Generator in the run")
     plan: PlanParams = section(PlanParams)
     placement: PlacementParams = section(PlacementParams)
+    ultrasound: UltrasoundParams = section(UltrasoundParams)
 
 
 def load_config(path: str | Path | None = None) -> RunConfig:

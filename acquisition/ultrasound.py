@@ -1,0 +1,391 @@
+"""The simulated linear-array B-mode scanner: tissue model + probe pose -> a 145 x 100 uint8 frame.
+
+Per scan line (one per image column, along the probe's z axis from its face point):
+
+1. Coupling: the line is coupled when its face point is inside the tissue or within ``gel_gap_m`` of the
+   skin (the gap is filled with gel). An uncoupled element shows only its in-air reverberation.
+2. Compression: the tissue column under a pressed-in face point is shortened by the indentation, the
+   strain shared over the layers by their Young's moduli (:mod:`acquisition.compression`).
+3. Sampling: the material column is sampled in the phantom frame (nearest-voxel labels) and mapped to
+   display depth through the strain and each tissue's speed of sound (the scanner assumes
+   ``assumed_speed_m_s``, as a real one does).
+4. Echoes: diffuse scatter from the tissue-fixed scatterer field (:mod:`acquisition.speckle`) times each
+   tissue's scattering strength; specular echoes at label changes with the amplitude reflection
+   coefficient (Z2 - Z1) / (Z2 + Z1); each interface passes 1 - R^2 of the round-trip amplitude, and
+   attenuation (dB/cm/MHz, round trip) accumulates along the line, so bone and air shadow.
+5. Lens reverberation: the pulse rings between the lens face and the matching layers; its echoes sit
+   every ``lens_thickness_m * c0 / lens_speed_m_s`` and fall by R_front * ``lens_back_reflection`` per
+   bounce, R_front being the lens/medium reflection (~1 against air, small against gel or skin).
+6. Point-spread function: the complex reflectivity is convolved with an analytic Gaussian pulse at the
+   centre frequency along the line and a Gaussian beam across lines; the envelope is its magnitude.
+7. Scanner display: area-resampled to the output rows, electronic noise (power-added, drawn from the
+   passed Generator each frame), time-gain compensation, log compression to ``dynamic_range_db``.
+
+Everything that depends only on the tissue model is prepared once in :class:`UltrasoundSimulator`;
+per frame the work is one numba pass over the lines plus OpenCV filtering.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numba
+import numpy as np
+
+from acquisition.compression import strain_profile
+from acquisition.probe import ProbeParams
+from acquisition.speckle import occupancy, scatterer
+from acquisition.tissue import LABEL, TissueModel
+from acquisition.tissue_properties import TissueProperties, default_tissue_properties, label_table
+from pipeline import se3
+from pipeline.params import param
+
+AIR, GEL, BONE = LABEL["air"], LABEL["gel"], LABEL["bone"]
+
+
+class UltrasoundError(ValueError):
+    """An input the simulator cannot image (wrong shape, non-finite pose); the message says which."""
+
+
+@dataclass(frozen=True)
+class UltrasoundParams:
+    """The simulated scanner: coupling, beam, scatterers, display. Defaults: a VF13-5-like probe on an
+    X300-like display (60 dB dynamic range, TGC matched to ~0.5 dB/cm/MHz)."""
+
+    gel_gap_m: float = param(0.5e-3, lo=0.0, hi=0.01, doc="largest face-skin gap that gel still couples, m")
+    oversampling: int = param(4, lo=1, hi=32, doc="internal axial samples per output row")
+    axial_psf_sigma_m: float = param(0.12e-3, lo=1e-5, hi=2e-3, doc="axial pulse envelope sigma, m")
+    lateral_psf_sigma_m: float = param(0.25e-3, lo=1e-5, hi=5e-3, doc="lateral beam profile sigma, m")
+    scatterer_cell_m: float = param(50e-6, lo=5e-6, hi=1e-3, doc="scatterer grid cell side (phantom frame), m")
+    backscatter_db: float = param(-36.0, lo=-100.0, hi=0.0,
+                                  doc="diffuse scatter of strength-1 tissue per sample, dB re a perfect reflector")
+    noise_db: float = param(-85.0, lo=-200.0, hi=0.0, doc="electronic noise power before TGC, dB re a perfect reflector")
+    gain_db: float = param(0.0, lo=-60.0, hi=60.0, doc="overall receive gain, dB")
+    tgc_db_cm_mhz: float = param(0.5, lo=0.0, hi=5.0, doc="TGC slope as one-way attenuation it undoes, dB/cm/MHz")
+    dynamic_range_db: float = param(60.0, lo=10.0, hi=120.0, doc="display dynamic range mapped to 0..255, dB")
+    assumed_speed_m_s: float = param(1540.0, lo=1000.0, hi=2000.0, doc="speed of sound the scanner assumes, m/s")
+    lens_thickness_m: float = param(1.0e-3, lo=1e-4, hi=5e-3, doc="acoustic lens thickness, m")
+    lens_speed_m_s: float = param(1000.0, lo=500.0, hi=3000.0, doc="speed of sound in the silicone lens, m/s")
+    lens_impedance_mrayl: float = param(1.4, lo=0.5, hi=5.0, doc="lens acoustic impedance, MRayl")
+    lens_back_reflection: float = param(0.45, lo=0.0, hi=0.99,
+                                        doc="amplitude returned by the matching layers per lens round trip")
+    support_depth_m: float = param(0.04, lo=0.001, hi=0.3, doc="deepest support of the compressed column, m")
+    max_strain: float = param(0.8, lo=0.0, hi=0.95, doc="largest compressive strain of a layer")
+
+
+@dataclass(frozen=True)
+class SimulatedFrame:
+    """One B-mode frame and the per-line contact state it was made with."""
+
+    image: np.ndarray           # (rows, columns) uint8
+    coupled: np.ndarray         # (columns,) bool: the line's element couples into tissue
+    indentation_m: np.ndarray   # (columns,) face point depth below the undeformed skin (< 0: gap), m
+
+
+@numba.njit(cache=True, inline="always")
+def _label(labels, origin, inv_spacing, x, y, z):
+    i = int(math.floor((x - origin[0]) * inv_spacing[0] + 0.5))
+    j = int(math.floor((y - origin[1]) * inv_spacing[1] + 0.5))
+    k = int(math.floor((z - origin[2]) * inv_spacing[2] + 0.5))
+    if i < 0 or j < 0 or k < 0 or k >= labels.shape[0] or j >= labels.shape[1] or i >= labels.shape[2]:
+        return AIR
+    return labels[k, j, i]
+
+
+@numba.njit(cache=True)
+def _occupied(labels, origin, inv_spacing, x, y, z):
+    """Trilinear interpolation of the tissue indicator (label != air) at a phantom point."""
+    fx = (x - origin[0]) * inv_spacing[0]
+    fy = (y - origin[1]) * inv_spacing[1]
+    fz = (z - origin[2]) * inv_spacing[2]
+    i0, j0, k0 = int(math.floor(fx)), int(math.floor(fy)), int(math.floor(fz))
+    wx, wy, wz = fx - i0, fy - j0, fz - k0
+    total = 0.0
+    for dk in range(2):
+        k = k0 + dk
+        if k < 0 or k >= labels.shape[0]:
+            continue
+        for dj in range(2):
+            j = j0 + dj
+            if j < 0 or j >= labels.shape[1]:
+                continue
+            for di in range(2):
+                i = i0 + di
+                if i < 0 or i >= labels.shape[2] or labels[k, j, i] == AIR:
+                    continue
+                total += (wx if di else 1.0 - wx) * (wy if dj else 1.0 - wy) * (wz if dk else 1.0 - wz)
+    return total
+
+
+@numba.njit(cache=True)
+def _indentation(labels, origin, inv_spacing, step_m, points, direction, max_indentation_m, max_gap_m, out):
+    """Signed depth of each face point below the skin along ``direction`` (< 0: a gap; -inf: none)."""
+    for c in range(points.shape[0]):
+        p = points[c]
+        inside = _occupied(labels, origin, inv_spacing, p[0], p[1], p[2]) >= 0.5
+        sign = -1.0 if inside else 1.0
+        limit = max_indentation_m if inside else max_gap_m
+        out[c] = max_indentation_m if inside else -np.inf
+        prev_t, prev_v = 0.0, _occupied(labels, origin, inv_spacing, p[0], p[1], p[2]) - 0.5
+        t = 0.0
+        while t < limit:
+            t = min(t + step_m, limit)
+            s = sign * t
+            v = _occupied(labels, origin, inv_spacing, p[0] + s * direction[0], p[1] + s * direction[1],
+                          p[2] + s * direction[2]) - 0.5
+            if (v >= 0.0) != (prev_v >= 0.0):
+                crossing = prev_t + (t - prev_t) * prev_v / (prev_v - v)
+                out[c] = crossing if inside else -crossing
+                break
+            prev_t, prev_v = t, v
+
+
+@numba.njit(cache=True, inline="always")
+def _add_echo(re, im, n, c, amplitude, z, two_k0):
+    if 0 <= n < re.shape[0]:
+        re[n, c] += amplitude * math.cos(two_k0 * z)
+        im[n, c] -= amplitude * math.sin(two_k0 * z)
+
+
+@numba.njit(cache=True)
+def _lens_reverberation(re, im, c, r_front, r_back, spacing_m, dz, two_k0):
+    amplitude = r_front
+    z = spacing_m
+    depth = re.shape[0] * dz
+    while z < depth and amplitude > 1e-7:
+        _add_echo(re, im, int(z / dz), c, amplitude, z, two_k0)
+        amplitude *= r_front * r_back
+        z += spacing_m
+
+
+@numba.njit(cache=True)
+def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_step, amplitude, occupancy_,
+                  compliance, points, direction, indentation, gel_gap_m, dz, du, n_material, support_depth_m,
+                  max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back, re, im, coupled,
+                  lab_u, comp_u, strain, zd):
+    """Complex reflectivity (re, im: (N, C)) of every scan line, before the point-spread function."""
+    n_display = re.shape[0]
+    for c in range(points.shape[0]):
+        ind = indentation[c]
+        p = points[c]
+        if not ind >= -gel_gap_m:  # also NaN and -inf: no skin within a gel gap
+            coupled[c] = False
+            r_air = abs(impedance[AIR] - lens_z) / (impedance[AIR] + lens_z)
+            _lens_reverberation(re, im, c, r_air, lens_back, lens_spacing_m, dz, two_k0)
+            continue
+        coupled[c] = True
+        gap = max(-ind, 0.0)
+        delta = max(ind, 0.0)
+        t_skin = -ind
+        n_u = min(n_material, int((max(support_depth_m, 1.15 * n_display * dz) + delta) / du) + 2)
+        # The material column below the undeformed skin point, and its support.
+        first_tissue = -1
+        n_support = n_u
+        for k in range(n_u):
+            t = t_skin + k * du
+            lab = _label(labels, origin, inv_spacing, p[0] + t * direction[0], p[1] + t * direction[1],
+                         p[2] + t * direction[2])
+            if lab == AIR:
+                if first_tissue < 0 and k * du <= gel_gap_m:
+                    lab = GEL  # a thin gap between the face and the voxelised skin: gel
+                elif first_tissue >= 0 and n_support == n_u:
+                    n_support = k  # the beam leaves the tissue: its far side is the support
+            else:
+                if first_tissue < 0:
+                    first_tissue = k
+                    if delta > 0.0:  # pressed in: the voxelised skin starts at the face, not below it
+                        for kk in range(k):
+                            lab_u[kk] = lab
+                            comp_u[kk] = compliance[lab]
+                if lab == BONE and n_support == n_u:
+                    n_support = k
+            lab_u[k] = lab
+            comp_u[k] = compliance[lab]
+        n_support = min(n_support, int(support_depth_m / du) + 1, n_u)
+        strain_profile(comp_u[:n_u], n_support, du, delta, max_strain, strain[:n_u])
+        # Display depth (what the scanner assumes from the echo time) of each material sample's top.
+        zd[0] = gap * c0 / speed[GEL]
+        for k in range(n_u):
+            zd[k + 1] = zd[k] + (1.0 - strain[k]) * du * c0 / speed[lab_u[k]]
+        front = GEL if gap > 0.0 else lab_u[0]
+        r_front = abs(impedance[front] - lens_z) / (impedance[front] + lens_z)
+        _lens_reverberation(re, im, c, r_front, lens_back, lens_spacing_m, dz, two_k0)
+        prev = front
+        gain = 1.0
+        k = 0
+        for n in range(n_display):
+            z = (n + 0.5) * dz
+            if z < zd[0]:
+                lab = GEL
+                u = 0.0
+            else:
+                while k < n_u - 1 and zd[k + 1] <= z:
+                    k += 1
+                if zd[k + 1] <= z:
+                    break  # beyond the sampled column
+                u = (k + (z - zd[k]) / (zd[k + 1] - zd[k])) * du
+                lab = lab_u[k]
+            if lab != prev:
+                r = (impedance[lab] - impedance[prev]) / (impedance[lab] + impedance[prev])
+                _add_echo(re, im, n, c, gain * r, z, two_k0)
+                gain *= 1.0 - r * r
+                prev = lab
+            if amplitude[lab] > 0.0:
+                t = t_skin + u
+                s_re, s_im = scatterer(p[0] + t * direction[0], p[1] + t * direction[1], p[2] + t * direction[2],
+                                       inv_cell, seed, occupancy_[lab])
+                re[n, c] += gain * amplitude[lab] * s_re
+                im[n, c] += gain * amplitude[lab] * s_im
+            gain *= attenuation_step[lab]
+            if gain < 1e-7:
+                break  # -140 dB: below any display
+
+
+class UltrasoundSimulator:
+    """B-mode frames of one tissue model through one probe.
+
+    Parameters
+    ----------
+    tissue : the labelled tissue in the phantom frame.
+    probe : image geometry and centre frequency.
+    params : the scanner model.
+    speckle_seed : seed of the tissue-fixed scatterer field (the same seed: the same tissue speckle).
+    properties : tissue properties by name (default: ``data/tissues.toml``).
+    """
+
+    def __init__(self, tissue: TissueModel, probe: ProbeParams | None = None,
+                 params: UltrasoundParams | None = None, speckle_seed: int = 0,
+                 properties: dict[str, TissueProperties] | None = None) -> None:
+        self.tissue = tissue
+        self.probe = probe or ProbeParams()
+        self.params = params or UltrasoundParams()
+        p, f0 = self.params, self.probe.center_frequency_hz
+        props = properties or default_tissue_properties()
+        self.labels = np.ascontiguousarray(tissue.labels)
+        self.origin = np.asarray(tissue.origin_m, np.float64)
+        self.inv_spacing = 1.0 / np.asarray(tissue.spacing_m, np.float64)
+        self.surface_step_m = 0.5 * float(np.min(tissue.spacing_m))
+        _, dz_row = self.probe.pixel_spacing_m
+        self.dz = dz_row / p.oversampling
+        self.n_display = self.probe.rows * p.oversampling
+        c0 = p.assumed_speed_m_s
+        self.speed = label_table(props, "speed_m_s")
+        self.impedance = label_table(props, "impedance_mrayl")
+        alpha = np.array([props[name].attenuation_np_per_m(f0) for name in props])
+        # Round-trip amplitude factor per display sample: the physical path of one sample is dz c / c0.
+        self.attenuation_step = np.exp(-2.0 * alpha * self.dz * self.speed / c0)
+        self.amplitude = label_table(props, "scattering_strength") * 10.0 ** (p.backscatter_db / 20.0)
+        self.occupancy = occupancy(label_table(props, "scatterer_density_per_mm3"), p.scatterer_cell_m)
+        self.amplitude[self.occupancy <= 0.0] = 0.0
+        self.compliance = 1.0 / label_table(props, "youngs_modulus_pa")
+        self.two_k0 = 2.0 * 2.0 * math.pi * f0 / c0
+        self.lens_spacing_m = p.lens_thickness_m * c0 / p.lens_speed_m_s
+        max_indentation = p.support_depth_m
+        self.n_material = int((max(p.support_depth_m, 1.15 * self.probe.depth_m) + max_indentation) / self.dz) + 2
+        self.axial_re, self.axial_im = self._axial_pulse()
+        self.lateral = self._lateral_beam()
+        rows_z = self.probe.row_z_m()
+        self.tgc_db = (2.0 * p.tgc_db_cm_mhz * f0 / 1e6 * rows_z * 100.0 + p.gain_db).astype(np.float32)[:, None]
+        self.noise_power = np.float32(10.0 ** (p.noise_db / 10.0))
+        self.speckle_seed = np.uint64(speckle_seed)
+        self._scratch = (np.zeros(self.n_material, np.uint8), np.zeros(self.n_material),
+                         np.zeros(self.n_material), np.zeros(self.n_material + 1))
+
+    def _axial_pulse(self) -> tuple[np.ndarray, np.ndarray]:
+        """Analytic Gaussian pulse sampled at the internal step: real and imaginary taps (T, 1) float32."""
+        sigma = self.params.axial_psf_sigma_m
+        half = int(math.ceil(3.0 * sigma / self.dz))
+        z = np.arange(-half, half + 1) * self.dz
+        envelope = np.exp(-0.5 * (z / sigma) ** 2)
+        return ((envelope * np.cos(self.two_k0 * z)).astype(np.float32)[:, None],
+                (envelope * np.sin(self.two_k0 * z)).astype(np.float32)[:, None])
+
+    def _lateral_beam(self) -> np.ndarray:
+        """Gaussian beam profile across lines, normalised to unit sum, (1, T) float32."""
+        dx, _ = self.probe.pixel_spacing_m
+        sigma = self.params.lateral_psf_sigma_m / dx
+        half = max(1, int(math.ceil(3.0 * sigma)))
+        w = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+        return (w / w.sum()).astype(np.float32)[None, :]
+
+    def _lines(self, base_T_phantom: np.ndarray, base_T_probe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Face points of the scan lines (C, 3) and the beam direction (3,), phantom frame."""
+        for name, T in (("base_T_phantom", base_T_phantom), ("base_T_probe", base_T_probe)):
+            if np.shape(T) != (4, 4) or not np.all(np.isfinite(T)):
+                raise UltrasoundError(f"{name} must be a finite 4x4 pose, got shape {np.shape(T)}")
+        phantom_T_probe = se3.inv(np.asarray(base_T_phantom, float)) @ np.asarray(base_T_probe, float)
+        x = self.probe.line_x_m()
+        points = phantom_T_probe[:3, 3] + np.outer(x, phantom_T_probe[:3, 0])
+        return np.ascontiguousarray(points), np.ascontiguousarray(phantom_T_probe[:3, 2])
+
+    def indentation(self, base_T_phantom: np.ndarray, base_T_probe: np.ndarray,
+                    max_gap_m: float = 0.005) -> np.ndarray:
+        """Depth (m) of each scan line's face point below the undeformed skin along the beam, (C,).
+
+        From geometry alone (the tissue's label boundary, trilinear to sub-voxel precision): positive
+        when pressed in (capped at ``support_depth_m``), negative for a gap, -inf when no skin lies within
+        ``max_gap_m`` ahead of the face.
+        """
+        points, direction = self._lines(base_T_phantom, base_T_probe)
+        out = np.empty(len(points))
+        _indentation(self.labels, self.origin, self.inv_spacing, self.surface_step_m, points, direction,
+                     self.params.support_depth_m, float(max_gap_m), out)
+        return out
+
+    def frame(self, base_T_phantom: np.ndarray, base_T_probe: np.ndarray, rng: np.random.Generator,
+              indentation_m: np.ndarray | None = None) -> SimulatedFrame:
+        """Simulate one frame.
+
+        Parameters
+        ----------
+        base_T_phantom : (4, 4) the TRUE phantom pose in the base frame.
+        base_T_probe : (4, 4) the probe pose in the base frame.
+        rng : the Generator of this frame's electronic noise.
+        indentation_m : (columns,) face depth below the undeformed skin per line, m (< 0: gap, -inf: no
+            skin); from the contact model. ``None``: :meth:`indentation` (geometry alone).
+        """
+        points, direction = self._lines(base_T_phantom, base_T_probe)
+        columns = self.probe.columns
+        if indentation_m is None:
+            indentation_m = np.empty(columns)
+            _indentation(self.labels, self.origin, self.inv_spacing, self.surface_step_m, points, direction,
+                         self.params.support_depth_m, 2.0 * self.params.gel_gap_m + self.surface_step_m,
+                         indentation_m)
+        else:
+            indentation_m = np.asarray(indentation_m, np.float64)
+            if indentation_m.shape != (columns,) or np.any(np.isnan(indentation_m)):
+                raise UltrasoundError(f"indentation_m must be ({columns},) per-line depths in m (no NaN), "
+                                      f"got shape {indentation_m.shape}")
+            indentation_m = np.minimum(indentation_m, self.params.support_depth_m)
+        p = self.params
+        re = np.zeros((self.n_display, columns), np.float32)
+        im = np.zeros((self.n_display, columns), np.float32)
+        coupled = np.zeros(columns, np.bool_)
+        _reflectivity(self.labels, self.origin, self.inv_spacing, self.speed, self.impedance,
+                      self.attenuation_step, self.amplitude, self.occupancy, self.compliance, points, direction,
+                      indentation_m, p.gel_gap_m, self.dz, self.dz, self.n_material, p.support_depth_m,
+                      p.max_strain, 1.0 / p.scatterer_cell_m, self.speckle_seed, p.assumed_speed_m_s,
+                      self.two_k0, p.lens_impedance_mrayl, self.lens_spacing_m, p.lens_back_reflection,
+                      re, im, coupled, *self._scratch)
+        image = self.display(self.envelope(re, im), rng)
+        return SimulatedFrame(image=image, coupled=coupled, indentation_m=indentation_m)
+
+    def envelope(self, re: np.ndarray, im: np.ndarray) -> np.ndarray:
+        """Envelope of the reflectivity through the PSF, resampled to (rows, columns) float32."""
+        border = cv2.BORDER_CONSTANT
+        rr = cv2.sepFilter2D(re, -1, self.lateral, self.axial_re, borderType=border)
+        ii = cv2.sepFilter2D(im, -1, self.lateral, self.axial_im, borderType=border)
+        ri = cv2.sepFilter2D(re, -1, self.lateral, self.axial_im, borderType=border)
+        ir = cv2.sepFilter2D(im, -1, self.lateral, self.axial_re, borderType=border)
+        magnitude = cv2.magnitude(rr - ii, ri + ir)
+        return cv2.resize(magnitude, (self.probe.columns, self.probe.rows), interpolation=cv2.INTER_AREA)
+
+    def display(self, envelope: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Scanner display of an envelope (rows, columns): electronic noise, TGC, log compression -> uint8."""
+        noise = rng.standard_exponential(envelope.shape, dtype=np.float32)
+        power = envelope * envelope + self.noise_power * noise
+        level_db = 10.0 * np.log10(power) + self.tgc_db
+        scale = 255.0 / self.params.dynamic_range_db
+        return np.clip((level_db + self.params.dynamic_range_db) * scale, 0.0, 255.0).astype(np.uint8)
