@@ -1,0 +1,86 @@
+"""The plan stage: tissue surface -> ``plan.h5`` (reference probe poses in the robot base frame) + recording.
+
+The plan is computed in the phantom frame and mapped to the base frame with the ASSUMED
+``base_T_phantom`` (what a real system measures); in simulation the true pose is stored apart under
+``/ground_truth``. With a config, the surface is the config's tissue model and the poses come from
+``[placement]``; with a user's surface, ``base_T_phantom`` is given (identity by default) and no truth
+is known.
+"""
+
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+
+from acquisition.placement import assumed_base_T_phantom, true_base_T_phantom
+from acquisition.planning import VARIANTS, PlanParams, apply_variant, plan_path
+from pipeline import se3
+from pipeline.config import RunConfig
+from pipeline.params import to_dict
+from pipeline.progress import say
+from pipeline.recording import stage_recording
+from pipeline.store.plan import Plan, write_plan
+
+PLAN_FILE = "plan.h5"
+AXIS_LENGTH_M = 0.006      # length of the waypoint frame axes in the recording
+_PLACEMENT_STREAM = zlib.crc32(b"placement")   # the placement draws from its own seeded stream
+
+
+def make_plan(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams, base_T_phantom: np.ndarray,
+              surface_name: str = "", true_base_T_phantom: np.ndarray | None = None) -> Plan:
+    """Plan ``params`` (its variant included) on a surface in the phantom frame (metres)."""
+    base_T_phantom = se3.check_rigid(base_T_phantom, "assumed base_T_phantom")
+    if true_base_T_phantom is not None:
+        true_base_T_phantom = se3.check_rigid(true_base_T_phantom, "true base_T_phantom")
+    planned = plan_path(vertices_m, faces, params)
+    phantom_T_probe = apply_variant(planned.phantom_T_probe, params.variant, params.ray_direction)
+    return Plan(base_T_probe=base_T_phantom @ phantom_T_probe, phantom_T_probe=phantom_T_probe, s=planned.s,
+                segment=planned.segment, surface_vertices_m=np.asarray(vertices_m, float),
+                surface_faces=np.asarray(faces, np.int64), base_T_phantom=base_T_phantom,
+                path_kind=params.path, path_params=to_dict(params), variant=params.variant,
+                variant_name=VARIANTS[params.variant], surface_name=surface_name,
+                rays_missed=planned.rays_missed, true_base_T_phantom=true_base_T_phantom)
+
+
+def run(config: RunConfig, out_dir: str | Path, *, surface: tuple[np.ndarray, np.ndarray] | None = None,
+        surface_name: str = "", base_T_phantom: np.ndarray | None = None,
+        plan_file: str | Path | None = None) -> Path:
+    """Plan on the config's tissue model (or on ``surface`` = (vertices_m, faces)), write ``plan.h5`` and
+    log to ``out_dir/run.rrd``. Returns the plan file's path (default ``out_dir/plan.h5``)."""
+    out_dir = Path(out_dir)
+    if surface is None:
+        from acquisition.tissue_models import load_tissue_model
+        tissue = load_tissue_model(config)
+        surface = (tissue.surface_vertices_m, tissue.surface_faces)
+        surface_name = tissue.name
+        rng = np.random.default_rng([config.seed, _PLACEMENT_STREAM])
+        assumed = assumed_base_T_phantom(config.placement, rng) if base_T_phantom is None else base_T_phantom
+        truth = true_base_T_phantom(config.placement)
+    else:
+        assumed = np.eye(4) if base_T_phantom is None else base_T_phantom
+        truth = None
+    plan = make_plan(*surface, config.plan, assumed, surface_name=surface_name, true_base_T_phantom=truth)
+    path = write_plan(Path(plan_file) if plan_file is not None else out_dir / PLAN_FILE, plan)
+    with stage_recording(out_dir, "plan") as rec:
+        log_plan(rec, plan)
+    say(f"plan: {len(plan)} waypoints ({plan.path_kind}, variant {plan.variant}: {plan.variant_name}, "
+        f"{int(plan.segment.max()) + 1} pass(es), {plan.s[-1] * 1e3:.0f} mm) -> {path}")
+    return path
+
+
+def log_plan(rec: rr.RecordingStream, plan: Plan) -> None:
+    """Log the surface at its assumed pose, the path (one line strip per pass) and every waypoint frame."""
+    vertices = se3.apply(plan.base_T_phantom, plan.surface_vertices_m)
+    rec.log("world/plan/surface", rr.Mesh3D(vertex_positions=vertices, triangle_indices=plan.surface_faces,
+                                            albedo_factor=[230, 190, 160, 160]), static=True)
+    positions = plan.base_T_probe[:, :3, 3]
+    strips = [positions[plan.segment == k] for k in np.unique(plan.segment)]
+    rec.log("world/plan/path", rr.LineStrips3D(strips, colors=[40, 200, 80], radii=0.0005), static=True)
+    axes = plan.base_T_probe[:, :3, :3].transpose(0, 2, 1).reshape(-1, 3) * AXIS_LENGTH_M
+    colors = np.tile([[230, 40, 40], [40, 200, 40], [40, 80, 230]], (len(plan), 1))
+    rec.log("world/plan/frames", rr.Arrows3D(origins=np.repeat(positions, 3, axis=0), vectors=axes,
+                                             colors=colors), static=True)
+    rec.log("world/plan/waypoints", rr.Points3D(positions, radii=0.0008, colors=[40, 120, 230]), static=True)

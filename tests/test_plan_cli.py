@@ -1,0 +1,119 @@
+"""`rbus plan` end to end, in-process: a user's mesh in mm -> plan.h5 + run.rrd; options; bad input."""
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+import trimesh
+
+from acquisition.planning import PlanError, PlanParams
+from pipeline import se3
+from pipeline.cli import main
+from pipeline.recording import rerun_cli
+from pipeline.stages.plan import make_plan
+from pipeline.store.plan import read_plan
+
+
+@pytest.fixture(scope="module")
+def dome_stl(tmp_path_factory):
+    """A 50 mm sphere hanging below the bed plane (centre at z = -60 mm), written in millimetres."""
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=50.0)
+    mesh.apply_translation([0, 0, -60.0])
+    path = tmp_path_factory.mktemp("mesh") / "dome.stl"
+    mesh.export(path)
+    return path
+
+
+def test_plan_surface_spiral_end_to_end(tmp_path, dome_stl, capsys):
+    out = tmp_path / "x" / "plan.h5"
+    assert main(["plan", "--surface", str(dome_stl), "--path", "spiral", "--out", str(out)]) == 0
+    plan = read_plan(out, with_ground_truth=True)
+    assert plan.path_kind == "spiral" and plan.variant == 1 and plan.surface_name == "dome.stl"
+    assert np.array_equal(plan.base_T_phantom, np.eye(4)) and plan.true_base_T_phantom is None
+    # Read in millimetres: the surface is a 50 mm sphere in metres; the spiral fills its silhouette.
+    assert np.linalg.norm(plan.surface_vertices_m - [0, 0, -0.06], axis=1).max() == pytest.approx(0.05)
+    r = np.linalg.norm(plan.phantom_T_probe[:, :2, 3], axis=1)
+    assert r[0] < 1e-9 and 0.04 < r.max() <= 0.045 + 1e-9
+    assert np.allclose(np.diff(plan.s), 0.002)
+    assert (plan.phantom_T_probe[:, 2, 2] > 0).all()      # z into the tissue: upwards into the dome
+    printed = subprocess.run([rerun_cli(), "rrd", "print", str(tmp_path / "x" / "run.rrd")],
+                             capture_output=True, text=True, check=True).stdout
+    for entity in ("/world/plan/surface", "/world/plan/path", "/world/plan/frames"):
+        assert entity in printed
+    assert "waypoints" in capsys.readouterr().err
+
+
+def test_options_pose_units_ray_direction_variant(tmp_path, dome_stl):
+    pose = se3.make(se3.rotation_about([0, 0, 1], np.pi / 6), [0.55, 0.01, 0.8])   # --units m: metres
+    pose_file = tmp_path / "base_T_phantom.json"
+    pose_file.write_text(json.dumps(pose.tolist()))
+    mesh_m = trimesh.load(dome_stl)
+    mesh_m.apply_scale(1e-3)
+    mesh_m.apply_transform(se3.make(se3.rotation_about([0, 1, 0], -np.pi / 2)))   # now faces +x
+    mesh_file = tmp_path / "dome_m.ply"
+    mesh_m.export(mesh_file)
+    assert main(["plan", "--surface", str(mesh_file), "--units", "m", "--path", "raster", "--ray-direction",
+                 "-1", "0", "0", "--variant", "4", "--line-spacing-mm", "15", "--drop-misses",
+                 "--base-T-phantom", str(pose_file), "--out", str(tmp_path / "run")]) == 0
+    plan = read_plan(tmp_path / "run" / "plan.h5")
+    assert np.allclose(plan.base_T_phantom, pose, atol=1e-15)
+    assert np.allclose(plan.base_T_probe, pose @ plan.phantom_T_probe, atol=1e-12)
+    assert plan.path_params["ray_direction"] == [-1.0, 0.0, 0.0] and plan.variant == 4
+    assert plan.segment.max() >= 4 and plan.rays_missed > 0
+    # Variant 4: one orientation, one height along the ray (phantom x), the in-plane positions vary.
+    assert np.ptp(plan.phantom_T_probe[:, :3, :3], axis=0).max() == 0
+    assert np.ptp(plan.phantom_T_probe[:, 0, 3]) < 1e-15
+    assert np.ptp(plan.phantom_T_probe[:, 1, 3]) > 0.05 and np.ptp(plan.phantom_T_probe[:, 2, 3]) > 0.05
+    assert (tmp_path / "run" / "run.rrd").is_file()
+
+
+def test_base_T_phantom_text_file_in_millimetres(tmp_path, dome_stl):
+    pose_file = tmp_path / "pose.txt"
+    np.savetxt(pose_file, se3.make(translation=[550.0, 0.0, 800.0]))
+    assert main(["plan", "--surface", str(dome_stl), "--base-T-phantom", str(pose_file), "--out",
+                 str(tmp_path / "plan.h5")]) == 0
+    plan = read_plan(tmp_path / "plan.h5")
+    assert np.allclose(plan.base_T_phantom[:3, 3], [0.55, 0.0, 0.8], atol=1e-15)
+
+
+@pytest.mark.parametrize("matrix, message", [
+    (np.diag([2.0, 1, 1, 1]), "not rigid"),
+    (np.full((4, 4), np.nan), "NaN"),
+    (np.eye(3), "4x4"),
+])
+def test_bad_base_T_phantom_is_refused(tmp_path, dome_stl, capsys, matrix, message):
+    pose_file = tmp_path / "pose.txt"
+    np.savetxt(pose_file, matrix)
+    code = main(["plan", "--surface", str(dome_stl), "--base-T-phantom", str(pose_file), "--out", str(tmp_path)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not (tmp_path / "plan.h5").exists()
+
+
+def test_misses_fail_on_the_command_line(tmp_path, dome_stl, capsys):
+    code = main(["plan", "--surface", str(dome_stl), "--path", "raster", "--out", str(tmp_path)])
+    assert code == 2
+    assert "missed the surface" in capsys.readouterr().err and not (tmp_path / "plan.h5").exists()
+
+
+def test_missing_surface_file_is_named(tmp_path, capsys):
+    assert main(["plan", "--surface", str(tmp_path / "none.stl"), "--out", str(tmp_path)]) == 2
+    assert "none.stl" in capsys.readouterr().err
+
+
+def test_make_plan_refuses_non_rigid_pose_and_keeps_truth_apart(dome_stl):
+    mesh = trimesh.load(dome_stl)
+    vertices = mesh.vertices * 1e-3
+    truth = se3.make(translation=[0.55, 0, 0.8])
+    assumed = se3.make(se3.rotation_about([1, 0, 0], 0.01), [0.551, 0, 0.8])
+    plan = make_plan(vertices, mesh.faces, PlanParams(), assumed, true_base_T_phantom=truth)
+    assert np.allclose(plan.base_T_probe, assumed @ plan.phantom_T_probe)
+    assert np.array_equal(plan.true_base_T_phantom, truth)
+    sheared = np.eye(4)
+    sheared[0, 1] = 0.1
+    with pytest.raises(se3.TransformError):
+        make_plan(vertices, mesh.faces, PlanParams(), sheared)
+    with pytest.raises(PlanError):
+        make_plan(vertices, mesh.faces, PlanParams(path="raster"), np.eye(4))
