@@ -1,0 +1,287 @@
+"""The simulated scanner behaves like a real probe where it matters: coupling, speckle, shadowing,
+reverberation, compression. Tested on small labelled blocks built here (controlled geometry)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from acquisition.probe import ProbeParams
+from acquisition.speckle import scatterer_field
+from acquisition.tissue import LABEL, TissueModel
+from acquisition.tissue_properties import default_tissue_properties
+from acquisition.ultrasound import UltrasoundError, UltrasoundParams, UltrasoundSimulator
+from pipeline import se3
+
+PROBE = ProbeParams()
+BASE_T_PHANTOM = np.eye(4)
+BASE_T_PHANTOM[:3, 3] = (0.55, 0.0, 0.80)
+SKIN_Z = -0.060          # the blocks' scanned (lower) face, phantom frame
+SKIN_THICKNESS = 0.0015
+BLOCK_HALF_X = 0.040
+
+
+def _block(spacing: float, inclusions: bool) -> TissueModel:
+    """Fat block x in [-40, 40] mm, y in [-10, 10] mm, z in [-60, 0] mm with 1.5 mm of skin at its
+    lower face; with ``inclusions`` a cyst sphere (x = +10 mm, 20 mm deep, r = 4 mm) and a bone bar
+    along y (x = -12 mm, 25 mm deep, r = 2.5 mm). Voxel faces fall on the block's faces."""
+    lo = np.array([-BLOCK_HALF_X, -0.010, SKIN_Z])
+    hi = np.array([BLOCK_HALF_X, 0.010, 0.0])
+    n = np.round((hi - lo) / spacing).astype(int)
+    x, y, z = (lo[a] + (np.arange(n[a]) + 0.5) * spacing for a in range(3))
+    zz, yy, xx = np.meshgrid(z, y, x, indexing="ij", sparse=True)
+    labels = np.full((len(z), len(y), len(x)), LABEL["fat"], np.uint8)
+    labels[np.broadcast_to(zz < SKIN_Z + SKIN_THICKNESS, labels.shape)] = LABEL["skin"]
+    if inclusions:
+        labels[(xx - 0.010) ** 2 + (zz - (SKIN_Z + 0.020)) ** 2 + yy ** 2 < 0.004 ** 2] = LABEL["cyst"]
+        bar = np.broadcast_to((xx + 0.012) ** 2 + (zz - (SKIN_Z + 0.025)) ** 2 < 0.0025 ** 2, labels.shape)
+        labels[bar] = LABEL["bone"]
+    box = trimesh.creation.box(extents=hi - lo)
+    box.apply_translation((hi + lo) / 2)
+    return TissueModel("block", labels, np.full(3, spacing), lo + spacing / 2,
+                       np.asarray(box.vertices), np.asarray(box.faces))
+
+
+@pytest.fixture(scope="module")
+def fat_block() -> UltrasoundSimulator:
+    return UltrasoundSimulator(_block(0.0004, inclusions=False), PROBE, speckle_seed=7)
+
+
+@pytest.fixture(scope="module")
+def inclusion_block() -> UltrasoundSimulator:
+    return UltrasoundSimulator(_block(0.0003, inclusions=True), PROBE, speckle_seed=7)
+
+
+@pytest.fixture(scope="module")
+def confidence_map():
+    # acquisition.confidence is written alongside this simulator; the guard goes once it has landed.
+    return pytest.importorskip("acquisition.confidence").confidence_map
+
+
+def probe_pose(face_z: float, x: float = 0.0, tilt_rad: float = 0.0) -> np.ndarray:
+    """base_T_probe with the face centre at phantom (x, 0, face_z), beam along +z, tilted about y."""
+    phantom_T_probe = np.eye(4)
+    phantom_T_probe[:3, :3] = se3.rotation_about(np.array([0.0, 1.0, 0.0]), tilt_rad)
+    phantom_T_probe[:3, 3] = (x, 0.0, face_z)
+    return BASE_T_PHANTOM @ phantom_T_probe
+
+
+def image(sim: UltrasoundSimulator, pose: np.ndarray, seed: int = 0, **kwargs) -> np.ndarray:
+    return sim.frame(BASE_T_PHANTOM, pose, np.random.default_rng(seed), **kwargs).image
+
+
+def rows_between(z0: float, z1: float) -> slice:
+    _, dz = PROBE.pixel_spacing_m
+    return slice(int(round(z0 / dz)), int(round(z1 / dz)))
+
+
+def columns_between(x0: float, x1: float) -> np.ndarray:
+    x = PROBE.line_x_m()
+    return np.flatnonzero((x >= x0) & (x <= x1))
+
+
+def correlation(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.corrcoef(a.ravel().astype(float), b.ravel().astype(float))[0, 1])
+
+
+def test_frame_shape_and_determinism(fat_block):
+    pose = probe_pose(SKIN_Z + 0.001)
+    a = image(fat_block, pose, seed=3)
+    assert a.shape == (PROBE.rows, PROBE.columns) and a.dtype == np.uint8
+    again = UltrasoundSimulator(fat_block.tissue, PROBE, speckle_seed=7)
+    np.testing.assert_array_equal(a, image(again, pose, seed=3))
+
+
+def test_geometric_indentation_is_the_depth_below_the_surface(fat_block):
+    ind = fat_block.indentation(BASE_T_PHANTOM, probe_pose(SKIN_Z + 0.0023))
+    np.testing.assert_allclose(ind, 0.0023, atol=1e-6)
+    gap = fat_block.indentation(BASE_T_PHANTOM, probe_pose(SKIN_Z - 0.0012))
+    np.testing.assert_allclose(gap, -0.0012, atol=1e-6)
+    tilt = np.radians(4.0)
+    tilted = fat_block.indentation(BASE_T_PHANTOM, probe_pose(SKIN_Z, tilt_rad=tilt))
+    # Face point at x (probe) sits at phantom z = SKIN_Z - x sin(tilt); along the tilted beam its depth
+    # below the plane is -x sin(tilt) / cos(tilt).
+    np.testing.assert_allclose(tilted, -PROBE.line_x_m() * np.tan(tilt), atol=2e-6)
+
+
+def test_speckle_is_stable_and_electronic_noise_is_not(fat_block):
+    pose = probe_pose(SKIN_Z + 0.001)
+    a, b = image(fat_block, pose, seed=1), image(fat_block, pose, seed=2)
+    assert not np.array_equal(a, b)                      # electronic noise changes frame to frame
+    assert correlation(a, b) > 0.9                       # the tissue speckle does not
+    other_field = UltrasoundSimulator(fat_block.tissue, PROBE, speckle_seed=8)
+    assert abs(correlation(a[rows_between(0.005, 0.03)], image(other_field, pose, seed=1)[rows_between(0.005, 0.03)])) < 0.2
+
+
+def test_speckle_is_fixed_in_tissue_coordinates(fat_block):
+    dx, _ = PROBE.pixel_spacing_m
+    a = image(fat_block, probe_pose(SKIN_Z + 0.001))[rows_between(0.005, 0.03)]
+    b = image(fat_block, probe_pose(SKIN_Z + 0.001, x=dx))[rows_between(0.005, 0.03)]
+    # Moving the probe one line pitch along the array moves the same speckle one column.
+    assert correlation(b[:, 1:-2], a[:, 2:-1]) > 0.9
+    assert correlation(b, a) < 0.5
+
+
+def test_scatterer_field_statistics():
+    points = np.random.default_rng(0).uniform(-0.05, 0.05, (40000, 3))
+    field = scatterer_field(points, 5e-5, seed=3, occupancy=0.3)
+    np.testing.assert_array_equal(field, scatterer_field(points, 5e-5, seed=3, occupancy=0.3))
+    assert abs(np.mean(field != 0) - 0.3) < 0.01           # occupied cells
+    assert abs(np.mean(np.abs(field) ** 2) - 1.0) < 0.03   # unit mean power per cell
+    assert abs(np.mean(field)) < 0.02                      # zero-mean amplitudes
+    other = scatterer_field(points, 5e-5, seed=4, occupancy=0.3)
+    assert abs(np.vdot(field, other)) / len(points) < 0.03  # another seed: another field
+
+
+def test_full_contact_confidence_is_high_and_stable(fat_block, confidence_map):
+    means = [confidence_map(image(fat_block, probe_pose(SKIN_Z + 0.0015, x=x), seed=i)).mean()
+             for i, x in enumerate((-0.003, 0.0, 0.002, 0.004))]
+    assert min(means) > 0.6, means
+    assert np.ptp(means) < 0.03, means
+
+
+def test_lifted_probe_confidence_is_low(fat_block, confidence_map):
+    frame = fat_block.frame(BASE_T_PHANTOM, probe_pose(SKIN_Z - 0.005), np.random.default_rng(0))
+    assert not frame.coupled.any()
+    full = confidence_map(image(fat_block, probe_pose(SKIN_Z + 0.0015))).mean()
+    assert confidence_map(frame.image).mean() < full - 0.3
+
+
+def test_confidence_falls_monotonically_with_the_aperture_in_air(fat_block, confidence_map):
+    means = []
+    for fraction in (0.0, 0.2, 0.4, 0.6, 0.8, 1.0):
+        x = BLOCK_HALF_X - PROBE.aperture_m / 2 + fraction * PROBE.aperture_m
+        frame = fat_block.frame(BASE_T_PHANTOM, probe_pose(SKIN_Z + 0.0015, x=x), np.random.default_rng(1))
+        assert abs((1.0 - frame.coupled.mean()) - fraction) <= 0.02
+        means.append(confidence_map(frame.image).mean())
+    assert np.all(np.diff(means) < 0), means
+
+
+@pytest.mark.parametrize("tilt_deg", [6.0, -6.0])
+def test_tilted_probe_moves_the_confidence_barycentre_to_the_touching_side(fat_block, confidence_map, tilt_deg):
+    tilt = np.radians(tilt_deg)
+    half = PROBE.aperture_m / 2
+    # Rotating about +y lowers the +x end (away from the tissue above): the -x end touches for tilt > 0.
+    pose = probe_pose(SKIN_Z + 0.002 - half * np.sin(abs(tilt)), tilt_rad=tilt)
+    frame = fat_block.frame(BASE_T_PHANTOM, pose, np.random.default_rng(0))
+    touching = np.sign(-tilt_deg)
+    assert 0.2 < frame.coupled.mean() < 0.8
+    assert np.sign(np.mean(PROBE.line_x_m()[frame.coupled])) == touching
+    conf = confidence_map(frame.image)
+    barycentre_column = float(conf.sum(axis=0) @ np.arange(PROBE.columns)) / conf.sum()
+    assert np.sign(barycentre_column - (PROBE.columns - 1) / 2) == touching
+    assert abs(barycentre_column - (PROBE.columns - 1) / 2) > 5
+
+
+def test_bone_shadows_below_it_and_confidence_falls_there(inclusion_block, confidence_map):
+    img = image(inclusion_block, probe_pose(SKIN_Z + 0.001)).astype(float)
+    conf = confidence_map(img.astype(np.uint8))
+    below = rows_between(0.030, 0.042)
+    shadow, reference = columns_between(-0.013, -0.011), columns_between(-0.004, 0.002)
+    assert img[below][:, shadow].mean() < 0.5 * img[below][:, reference].mean()
+    assert conf[below][:, shadow].mean() < conf[below][:, reference].mean() - 0.1
+
+
+def test_bone_shadow_without_confidence(inclusion_block):
+    img = image(inclusion_block, probe_pose(SKIN_Z + 0.001)).astype(float)
+    above, below = rows_between(0.008, 0.018), rows_between(0.030, 0.042)
+    shadow = columns_between(-0.013, -0.011)
+    assert img[below][:, shadow].mean() < 0.5 * img[above][:, shadow].mean()
+    # The cyst (anechoic, low attenuation) is dark inside and brightens what lies below it.
+    cyst, beside = columns_between(0.009, 0.011), columns_between(-0.004, 0.002)
+    assert img[rows_between(0.0185, 0.0215)][:, cyst].mean() < 0.3 * img[rows_between(0.0185, 0.0215)][:, beside].mean()
+    assert img[below][:, cyst].mean() > img[below][:, beside].mean()
+
+
+def test_in_air_reverberation_bands_decay_to_the_noise_floor(fat_block):
+    frame = fat_block.frame(BASE_T_PHANTOM, probe_pose(SKIN_Z - 0.01), np.random.default_rng(0))
+    assert not frame.coupled.any()
+    profile = frame.image.astype(float).mean(axis=1)
+    _, dz = PROBE.pixel_spacing_m
+    p = fat_block.params
+    spacing_rows = p.lens_thickness_m * p.assumed_speed_m_s / p.lens_speed_m_s / dz
+    top = profile[rows_between(0.0, 0.012)] - profile[rows_between(0.0, 0.012)].mean()
+    autocorrelation = np.correlate(top, top, "full")[len(top) - 1:]
+    first_peak = 2 + int(np.argmax(autocorrelation[2:len(top) // 2]))
+    assert abs(first_peak - spacing_rows) <= 1.0
+    band_rows = (np.arange(1, 6) * spacing_rows).round().astype(int)
+    assert np.all(np.diff(profile[band_rows]) < 0)       # each band fainter than the one before
+    # Deeper than ~2 cm only electronic noise: the same as a display of no echo at all.
+    noise_only = fat_block.display(np.zeros((PROBE.rows, PROBE.columns), np.float32), np.random.default_rng(1))
+    deep = rows_between(0.025, 0.045)
+    assert abs(frame.image[deep].mean() - noise_only[deep].mean()) < 1.0
+    assert profile[band_rows[0]] > 200
+
+
+def _layered_column(spacing: float) -> TissueModel:
+    """x, y in [-25, 25] x [-5, 5] mm, from z = -50 mm up: 1.5 mm skin, fat, a 3 mm fibroglandular
+    sheet 20 mm above the skin surface, fat, a bone plate (the support) 35 mm above it."""
+    lo, hi = np.array([-0.025, -0.005, -0.050]), np.array([0.025, 0.005, 0.0])
+    n = np.round((hi - lo) / spacing).astype(int)
+    z = lo[2] + (np.arange(n[2]) + 0.5) * spacing
+    depth = z - lo[2]
+    column = np.full(len(z), LABEL["fat"], np.uint8)
+    column[depth < 0.0015] = LABEL["skin"]
+    column[(depth >= 0.020) & (depth < 0.023)] = LABEL["fibroglandular"]
+    column[(depth >= 0.035) & (depth < 0.040)] = LABEL["bone"]
+    labels = np.ascontiguousarray(np.broadcast_to(column[:, None, None], (n[2], n[1], n[0])))
+    box = trimesh.creation.box(extents=hi - lo)
+    box.apply_translation((hi + lo) / 2)
+    return TissueModel("layers", labels, np.full(3, spacing), lo + spacing / 2,
+                       np.asarray(box.vertices), np.asarray(box.faces))
+
+
+def _echo_depth(img: np.ndarray, near_m: float) -> float:
+    """Sub-row depth (m) of the brightest row of the column-mean profile within 1 mm of ``near_m``."""
+    _, dz = PROBE.pixel_spacing_m
+    profile = img.astype(float).mean(axis=1)
+    window = rows_between(near_m - 0.001, near_m + 0.001)
+    r = window.start + int(np.argmax(profile[window]))
+    a, b, c = profile[r - 1:r + 2]
+    return (r + 0.5 + 0.5 * (a - c) / (a - 2 * b + c)) * dz
+
+
+@pytest.mark.parametrize("indentation", [0.002, 0.004])
+def test_compression_moves_an_inclusion_up_by_the_layer_strain(indentation):
+    sim = UltrasoundSimulator(_layered_column(0.00025), PROBE, speckle_seed=1)
+    props = default_tissue_properties()
+    skin, fat, sheet = props["skin"], props["fat"], props["fibroglandular"]
+    c0 = sim.params.assumed_speed_m_s
+    rest_depth = 0.0015 * c0 / skin.speed_m_s + 0.0185 * c0 / fat.speed_m_s
+    rest = image(sim, probe_pose(-0.050))
+    pressed = image(sim, probe_pose(-0.050 + indentation))
+    # Springs in series from the skin to the bone plate: one stress, strain sigma / E in each layer.
+    compliance = 0.0015 / skin.youngs_modulus_pa + 0.0305 / fat.youngs_modulus_pa + 0.003 / sheet.youngs_modulus_pa
+    stress = indentation / compliance
+    shift = stress * (0.0015 / skin.youngs_modulus_pa * c0 / skin.speed_m_s
+                      + 0.0185 / fat.youngs_modulus_pa * c0 / fat.speed_m_s)
+    measured = _echo_depth(rest, rest_depth) - _echo_depth(pressed, rest_depth - shift)
+    _, dz = PROBE.pixel_spacing_m
+    assert abs(_echo_depth(rest, rest_depth) - rest_depth) < dz
+    assert measured == pytest.approx(shift, abs=0.25 * dz)
+
+
+def test_contact_model_indentation_overrides_geometry(fat_block):
+    pose = probe_pose(SKIN_Z + 0.001)
+    lifted = np.full(PROBE.columns, -np.inf)
+    frame = fat_block.frame(BASE_T_PHANTOM, pose, np.random.default_rng(0), indentation_m=lifted)
+    assert not frame.coupled.any()
+    with pytest.raises(UltrasoundError, match="indentation_m"):
+        fat_block.frame(BASE_T_PHANTOM, pose, np.random.default_rng(0), indentation_m=np.zeros(3))
+    with pytest.raises(UltrasoundError, match="base_T_probe"):
+        fat_block.frame(BASE_T_PHANTOM, np.full((4, 4), np.nan), np.random.default_rng(0))
+
+
+def test_gel_couples_a_thin_gap_only(fat_block):
+    gap = fat_block.params.gel_gap_m
+    near = fat_block.frame(BASE_T_PHANTOM, probe_pose(SKIN_Z - 0.6 * gap), np.random.default_rng(0))
+    far = fat_block.frame(BASE_T_PHANTOM, probe_pose(SKIN_Z - 1.5 * gap), np.random.default_rng(0))
+    assert near.coupled.all() and not far.coupled.any()
+
+
+def test_params_validate_in_config():
+    from pipeline.params import ConfigError, build
+    assert build(UltrasoundParams, {"gel_gap_m": 0.001}).gel_gap_m == 0.001
+    with pytest.raises(ConfigError, match="dynamic_range_db"):
+        build(UltrasoundParams, {"dynamic_range_db": 1.0})
