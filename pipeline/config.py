@@ -14,6 +14,8 @@ from acquisition.placement import PlacementParams
 from acquisition.planning import PlanParams
 from acquisition.ultrasound import UltrasoundParams
 from pipeline.params import build, load_toml, param, section
+from reconstruction.reconstruct import ReconstructParams
+from registration.register import RegisterParams
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 DEFAULT_CONFIG = DATA_DIR / "configs" / "default.toml"
@@ -27,6 +29,8 @@ class RunConfig:
     plan: PlanParams = section(PlanParams)
     placement: PlacementParams = section(PlacementParams)
     ultrasound: UltrasoundParams = section(UltrasoundParams)
+    register: RegisterParams = section(RegisterParams)
+    reconstruct: ReconstructParams = section(ReconstructParams)
 
 
 def load_config(path: str | Path | None = None) -> RunConfig:

@@ -97,6 +97,7 @@ def _direction(vector: np.ndarray, eigenvalue: float, centre_m: np.ndarray, leng
     t, w = vector[:3], vector[3:] / length_m
     if np.linalg.norm(vector[3:]) < 0.5:                   # mostly translation
         axis = t / np.linalg.norm(t)
+        axis = axis if axis[int(np.argmax(np.abs(axis)))] > 0 else -axis
         return Direction("translation", tuple(axis), None, 0.0, eigenvalue)
     wn = np.linalg.norm(w)
     axis = w / wn

@@ -19,6 +19,8 @@ from registration import metrics, observability, rigid
 from registration.contact_points import ContactError, ContactPoints, contact_points
 from registration.skin_target import SkinTarget
 
+ASSUMED_POSE_ATTR = "assumed_base_T_phantom"  # scan attribute: the assumed (planning) pose, JSON 4x4, metres
+
 
 @dataclass(frozen=True)
 class RegisterParams:

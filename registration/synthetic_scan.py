@@ -21,8 +21,8 @@ import open3d as o3d
 from acquisition.probe import ProbeParams
 from pipeline import se3
 from pipeline.store.scan import REQUIRED_FRAME_FIELDS, Scan, ScanWriter
+from registration.register import ASSUMED_POSE_ATTR
 
-ASSUMED_POSE_ATTR = "assumed_base_T_phantom"  # scan attribute: the planning (assumed) pose, JSON 4x4 metres
 TRUE_BASE_T_PHANTOM = se3.make(translation=(0.55, 0.0, 0.80))  # the scene's default true pose
 
 

@@ -1,0 +1,92 @@
+"""The register stage: ``scan.h5`` + MRI skin mesh -> ``registration.json`` + report + recording.
+
+Inputs and where their defaults come from:
+
+- the scan (tracked poses, confidence maps, measured indentation): ``out_dir/scan.h5``;
+- the MRI skin mesh (phantom = MRI frame, metres): given, else the plan's surface (``out_dir/plan.h5``);
+- the assumed ``base_T_phantom`` (the start): given, else the plan's, else the scan attribute
+  :data:`registration.register.ASSUMED_POSE_ATTR`; none at all starts from a global alignment;
+- simulation truth for evaluation only: the scan's ``/ground_truth/base_T_phantom`` (else the plan's),
+  and landmarks (lesion centroids, fiducials) when given.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import se3
+from pipeline.config import RunConfig
+from pipeline.progress import say
+from pipeline.recording import stage_recording
+from pipeline.store.plan import read_plan
+from pipeline.store.scan import read_scan
+from registration import report
+from registration.register import ASSUMED_POSE_ATTR, evaluate, register_scan
+from registration.skin_target import SkinTarget
+
+REGISTRATION_FILE = "registration.json"
+
+
+def assumed_from_scan(attrs: dict) -> np.ndarray | None:
+    """The assumed base_T_phantom a scan carries as a JSON attribute, or None."""
+    text = attrs.get(ASSUMED_POSE_ATTR)
+    return None if text is None else se3.check_rigid(np.array(json.loads(text), float), f"scan @{ASSUMED_POSE_ATTR}")
+
+
+def run(config: RunConfig, out_dir: str | Path, *, scan_file: str | Path | None = None,
+        plan_file: str | Path | None = None, surface: tuple[np.ndarray, np.ndarray] | None = None,
+        surface_name: str = "", base_T_phantom: np.ndarray | None = None,
+        landmarks_m: dict[str, np.ndarray] | None = None, out_file: str | Path | None = None) -> Path:
+    """Register the scan to the MRI skin and write ``registration.json`` (default ``out_dir/``), its
+    Markdown report and figures next to it, and the overlay into ``out_dir/run.rrd``. Returns the JSON path."""
+    out_dir = Path(out_dir)
+    params = config.register
+    scan_path = Path(scan_file) if scan_file is not None else out_dir / "scan.h5"
+    plan_path = Path(plan_file) if plan_file is not None else out_dir / "plan.h5"
+    scan = read_scan(scan_path, with_ground_truth=True)
+    plan = read_plan(plan_path, with_ground_truth=True) if (plan_file is not None or plan_path.is_file()) else None
+    inputs = {"scan": str(scan_path)}
+    if surface is None:
+        if plan is None:
+            raise FileNotFoundError(f"no MRI skin mesh: {plan_path} does not exist and no --mri was given; "
+                                    f"pass --mri FILE (mesh or MRI) or --plan plan.h5")
+        surface = (plan.surface_vertices_m, plan.surface_faces)
+        inputs["mri_mesh"] = f"{plan_path} /surface"
+    else:
+        inputs["mri_mesh"] = surface_name or "given"
+    if base_T_phantom is not None:
+        assumed, inputs["assumed_base_T_phantom"] = se3.check_rigid(base_T_phantom, "assumed base_T_phantom"), "given"
+    elif plan is not None:
+        assumed, inputs["assumed_base_T_phantom"] = plan.base_T_phantom, f"{plan_path} /base_T_phantom"
+    else:
+        assumed = assumed_from_scan(scan.attrs)
+        inputs["assumed_base_T_phantom"] = f"{scan_path} @{ASSUMED_POSE_ATTR}" if assumed is not None else "none"
+    inputs["landmarks"] = f"{len(landmarks_m)} given" if landmarks_m else "none"
+    truth = scan.ground_truth.get("base_T_phantom")
+    if truth is None and plan is not None:
+        truth = plan.true_base_T_phantom
+    target = SkinTarget(*surface, spacing_m=params.target_spacing_m, seed=config.seed)
+    say(f"register: {scan.n_frames} frames, skin target of {len(target.cloud.points)} samples")
+    registration = register_scan(scan, target, None if assumed is None else se3.inv(assumed), params, seed=config.seed)
+    evaluation = evaluate(registration, target, truth, landmarks_m, params)
+    json_path = Path(out_file) if out_file is not None else out_dir / REGISTRATION_FILE
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    stem = json_path.with_suffix("")
+    figures = {"overlay before/after": report.overlay_figure(stem.with_name(stem.name + "_overlay.png"), registration, target),
+               "surface distances": report.distance_figure(stem.with_name(stem.name + "_distances.png"), registration, target)}
+    evaluation["figures"] = {name: p.name for name, p in figures.items()}
+    report.write_json(json_path, evaluation, inputs)
+    report.write_markdown(json_path.with_suffix(".md"), evaluation, figures, inputs)
+    with stage_recording(out_dir, "register") as rec:
+        report.log_overlay(rec, registration, target)
+    summary = f"register: {evaluation['status']}, {len(registration.contacts)} contact points"
+    if "pose_error" in evaluation:
+        summary += (f", calibration error {evaluation['pose_error']['translation_mm']:.2f} mm "
+                    f"{evaluation['pose_error']['rotation_deg']:.2f} deg")
+    if not registration.observability.constrained:
+        summary += f" ({registration.observability.reason})"
+    say(f"{summary} -> {json_path}")
+    return json_path
