@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.params import param
 from reconstruction import frame_names
 
 INTERPOLATIONS = ("NEAREST_NEIGHBOR", "LINEAR")
@@ -28,19 +29,19 @@ class PlusConfigError(InputError):
 
 @dataclass(frozen=True)
 class HoleFillingElement:
-    """One PLUS hole-filling element; elements are tried in order until one fills the hole.
+    """One PLUS hole-filling element; elements are tried in order until one fills the hole
+    (see :mod:`reconstruction.hole_filling`). Sizes and sigma are in voxels."""
 
-    size : cube edge in voxels (odd) for NEAREST_NEIGHBOR, GAUSSIAN, GAUSSIAN_ACCUMULATION,
-        DISTANCE_WEIGHT_INVERSE; stdev : Gaussian sigma in voxels; min_ratio : fraction of the cube's voxels
-        that must be known (strictly more than this); stick_length_limit, sticks_to_use : STICK parameters.
-    """
+    type: str = param("STICK", choices=HOLE_FILLING_TYPES, doc="element kind")
+    size: int = param(3, lo=3, hi=31, doc="cube edge in voxels (odd) for the windowed elements")
+    stdev: float = param(1.0, lo=1e-3, hi=100.0, doc="Gaussian sigma in voxels")
+    min_ratio: float = param(0.0, lo=0.0, hi=0.999, doc="known voxels must be more than this fraction of the cube")
+    stick_length_limit: int = param(9, lo=2, hi=255, doc="STICK: longest stick, voxels")
+    sticks_to_use: int = param(1, lo=1, hi=13, doc="STICK: number of shortest sticks averaged")
 
-    type: str
-    size: int = 3
-    stdev: float = 1.0
-    min_ratio: float = 0.0
-    stick_length_limit: int = 9
-    sticks_to_use: int = 1
+    def validate(self) -> None:
+        if self.size % 2 == 0:
+            raise ValueError(f"hole-filling size {self.size} must be odd (voxels)")
 
 
 @dataclass(frozen=True)
