@@ -14,12 +14,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import open3d as o3d
 
 from pipeline.errors import InputError
 
-_INVALID_ID = o3d.t.geometry.RaycastingScene.INVALID_ID
+_INVALID_ID = np.uint32(o3d.t.geometry.RaycastingScene.INVALID_ID)
 
 
 class SurfaceError(InputError):
@@ -89,13 +90,14 @@ class SurfaceRaycaster:
         self._scene.add_triangles(o3d.core.Tensor((vertices - self._centre).astype(np.float32)),
                                   o3d.core.Tensor(self.faces[self._scene_faces].astype(np.uint32)))
 
-    def cast(self, origins_m: np.ndarray, directions: np.ndarray) -> RayHits:
+    def cast(self, origins_m: np.ndarray, directions: np.ndarray, threads: int = 0) -> RayHits:
         """First intersection of each ray ``origin + t * direction`` (t > 0) with the surface.
 
         Parameters
         ----------
         origins_m : (N, 3) ray origins.
         directions : (N, 3) or (3,) ray directions (normalised here).
+        threads : Embree threads (0: all cores).
         """
         origins = np.atleast_2d(np.asarray(origins_m, dtype=np.float64))
         directions = np.broadcast_to(np.asarray(directions, dtype=np.float64), origins.shape)
@@ -103,41 +105,55 @@ class SurfaceRaycaster:
         if not (np.isfinite(origins).all() and np.isfinite(directions).all()) or (norms == 0).any():
             raise InputError("ray origins and directions must be finite, with non-zero directions")
         directions = directions / norms[:, None]
-        rays = np.concatenate([origins - self._centre, directions], axis=1).astype(np.float32)
-        found = self._scene.cast_rays(o3d.core.Tensor(rays))
+        rays = np.empty((len(origins), 6), dtype=np.float32)
+        rays[:, :3] = origins - self._centre
+        rays[:, 3:] = directions
+        found = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=threads)
         ids = found["primitive_ids"].numpy()
         hit = ids != _INVALID_ID
-        triangle = np.full(len(origins), -1, dtype=np.int64)
-        triangle[hit] = self._scene_faces[ids[hit].astype(np.int64)]
-        distance = np.full(len(origins), np.inf)
-        points = np.full(origins.shape, np.nan)
-        normal_in = np.full(origins.shape, np.nan)
-        if hit.any():
-            t = moller_trumbore(origins[hit], directions[hit], *self.triangle_vertices(triangle[hit]))
-            # A grazing ray (parallel to the triangle's plane) has no stable plane solve: keep Embree's t.
-            grazing = np.abs(np.einsum("ij,ij->i", directions[hit], self.outward_normals[triangle[hit]])) < 1e-6
-            t = np.where(grazing | ~np.isfinite(t), found["t_hit"].numpy()[hit].astype(np.float64), t)
-            distance[hit] = t
-            points[hit] = origins[hit] + t[:, None] * directions[hit]
-            normal_in[hit] = -self.outward_normals[triangle[hit]]
+        distance, points, normal_in, triangle = _refine_hits(
+            origins, directions, ids, found["t_hit"].numpy(), self._scene_faces, self.faces, self.vertices_m,
+            self.outward_normals)
         return RayHits(hit=hit, distance_m=distance, points_m=points, triangle=triangle, normal_in=normal_in)
 
-    def triangle_vertices(self, triangle: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The three vertices (each (N, 3)) of the triangles with indices ``triangle`` (N,)."""
-        f = self.faces[triangle]
-        return self.vertices_m[f[:, 0]], self.vertices_m[f[:, 1]], self.vertices_m[f[:, 2]]
 
+@numba.njit(cache=True, nogil=True)
+def _refine_hits(origins, directions, ids, t_embree, scene_faces, faces, vertices, outward_normals):
+    """Float64 hits of rays on the triangles Embree found (ids into scene_faces; INVALID_ID = miss).
 
-def moller_trumbore(origins: np.ndarray, directions: np.ndarray, a: np.ndarray, b: np.ndarray,
-                    c: np.ndarray) -> np.ndarray:
-    """Ray parameter t of each ray's intersection with the plane of triangle (a, b, c), in float64.
-
-    The Möller–Trumbore solve (all arrays (N, 3)); the barycentric bounds are not enforced, because the
-    triangle is already known to be hit and Embree's float32 test may land a hair outside its edges.
+    The Möller–Trumbore solve of the ray against the hit triangle's plane; the barycentric bounds are not
+    enforced, because the triangle is known to be hit and Embree's float32 test may land a hair outside
+    its edges. A grazing ray (parallel to the plane) keeps Embree's distance.
+    Returns distance (N,), points (N, 3), normal_in (N, 3), triangle (N,) with inf / NaN / -1 on misses.
     """
-    e1, e2 = b - a, c - a
-    p = np.cross(directions, e2)
-    det = np.einsum("ij,ij->i", e1, p)
-    q = np.cross(origins - a, e1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.einsum("ij,ij->i", e2, q) / det
+    n = len(origins)
+    distance = np.full(n, np.inf)
+    points = np.full((n, 3), np.nan)
+    normal_in = np.full((n, 3), np.nan)
+    triangle = np.full(n, -1, dtype=np.int64)
+    for i in range(n):
+        if ids[i] == _INVALID_ID:
+            continue
+        f = scene_faces[ids[i]]
+        triangle[i] = f
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        e1 = vertices[b] - vertices[a]
+        e2 = vertices[c] - vertices[a]
+        w = origins[i] - vertices[a]
+        d = directions[i]
+        p = _cross(d, e2)
+        q = _cross(w, e1)
+        nrm = outward_normals[f]
+        grazing = abs(d[0] * nrm[0] + d[1] * nrm[1] + d[2] * nrm[2]) < 1e-6
+        t = float(t_embree[i]) if grazing else (e2[0] * q[0] + e2[1] * q[1] + e2[2] * q[2]) / (
+            e1[0] * p[0] + e1[1] * p[1] + e1[2] * p[2])
+        distance[i] = t
+        for k in range(3):
+            points[i, k] = origins[i, k] + t * d[k]
+            normal_in[i, k] = -nrm[k]
+    return distance, points, normal_in, triangle
+
+
+@numba.njit(cache=True, inline="always")
+def _cross(u, v):
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
