@@ -151,14 +151,53 @@ class ScanTrajectory:
         segments = {Phase.APPROACH: (self.base_T_start, self.hover), Phase.DESCEND: (self.hover, self.waypoints[0]),
                     Phase.SETTLE: (self.waypoints[0], self.waypoints[0]),
                     Phase.LIFT: (self.waypoints[-1], self.lifted), Phase.RETRACT: (self.lifted, self.base_T_start)}
-        for phase, (a_T, b_T) in segments.items():
-            sel = phases == phase
-            if sel.any():
-                duration = self.durations[phase]
-                u = (t[sel] - self.starts[phase]) / duration if duration > 0 else np.ones(int(sel.sum()))
-                poses[sel] = se3.interpolate(np.stack([a_T, b_T]), np.array([0.0, 1.0]), minimum_jerk(u))
+        _blend_segments(t, phases, poses, segments, self.starts, self.durations)
         sel = phases == Phase.SCAN
         if sel.any():
             s[sel] = np.minimum(self.length_m, (t[sel] - self.starts[Phase.SCAN]) * self.params.scan_speed_m_s)
             poses[sel] = self.path_pose(s[sel])
         return phases, poses, s
+
+
+def _blend_segments(t: np.ndarray, phases: np.ndarray, poses: np.ndarray, segments: dict, starts: dict,
+                    durations: dict) -> None:
+    """Fill ``poses`` where ``phases`` is a point-to-point phase: minimum-jerk blend between its two poses."""
+    for phase, (a_T, b_T) in segments.items():
+        sel = phases == phase
+        if sel.any():
+            duration = durations[phase]
+            u = (t[sel] - starts[phase]) / duration if duration > 0 else np.ones(int(sel.sum()))
+            poses[sel] = se3.interpolate(np.stack([a_T, b_T]), np.array([0.0, 1.0]), minimum_jerk(u))
+
+
+class ExitTrajectory:
+    """A safety stop at ``t0_s``: LIFT back along the probe axis of ``base_T_from`` by the lift height, then
+    RETRACT to ``base_T_start``, then DONE.
+
+    Parameters
+    ----------
+    base_T_from : the pose the probe is commanded to when the stop is decided.
+    base_T_start : where the robot retracts to.
+    t0_s : time of the stop, s.
+    params : lift height/speed and retract duration.
+    """
+
+    def __init__(self, base_T_from: np.ndarray, base_T_start: np.ndarray, t0_s: float, params: TrajectoryParams):
+        self.base_T_from = np.asarray(base_T_from, float)
+        self.base_T_start = np.asarray(base_T_start, float)
+        self.lifted = along_axis(self.base_T_from, -params.lift_height_m)
+        self.durations = {Phase.LIFT: params.lift_height_m / params.lift_speed_m_s,
+                          Phase.RETRACT: params.retract_duration_s}
+        self.starts = {Phase.LIFT: t0_s, Phase.RETRACT: t0_s + self.durations[Phase.LIFT]}
+        self.end_s = self.starts[Phase.RETRACT] + self.durations[Phase.RETRACT]
+
+    def sample(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Phases (M,), poses (M, 4, 4) and zeros for s (M,) at ``times_s`` (all >= t0_s)."""
+        t = np.asarray(times_s, float)
+        phases = np.where(t < self.starts[Phase.RETRACT], Phase.LIFT,
+                          np.where(t < self.end_s, Phase.RETRACT, Phase.DONE)).astype(np.int64)
+        poses = np.tile(self.base_T_start, (len(t), 1, 1))
+        _blend_segments(t, phases, poses, {Phase.LIFT: (self.base_T_from, self.lifted),
+                                           Phase.RETRACT: (self.lifted, self.base_T_start)},
+                        self.starts, self.durations)
+        return phases, poses, np.zeros(len(t))

@@ -70,3 +70,16 @@ def test_bad_paths_are_refused():
         ScanTrajectory(poses, np.array([0, 0.01, 0.02, 0.02, 0.03, 0.04]), poses[0], TrajectoryParams())
     with pytest.raises(TrajectoryError, match="at least 2"):
         ScanTrajectory(poses[:1], s[:1], poses[0], TrajectoryParams())
+
+
+def test_exit_lifts_along_the_current_axis_then_retracts():
+    from acquisition.trajectory import ExitTrajectory
+    poses, _ = _path()
+    start = se3.make(translation=(0.3, 0.0, 0.5))
+    p = TrajectoryParams(lift_height_m=0.02, lift_speed_m_s=0.02, retract_duration_s=1.0)
+    exit_ = ExitTrajectory(poses[2], start, 5.0, p)
+    phases, refs, _ = exit_.sample(np.array([5.0, 6.0, 6.5, 7.0, 7.5]))
+    assert list(phases) == [Phase.LIFT, Phase.RETRACT, Phase.RETRACT, Phase.DONE, Phase.DONE]
+    assert refs[0] == pytest.approx(poses[2])
+    assert refs[1][:3, 3] == pytest.approx(poses[2][:3, 3] - 0.02 * poses[2][:3, 2])
+    assert refs[3] == pytest.approx(start)
