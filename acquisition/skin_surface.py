@@ -1,0 +1,154 @@
+"""The skin surface of an MRI volume, segmented from its intensities and tessellated by marching cubes.
+
+1. Smooth the image (Gaussian) and split air from tissue with Otsu's threshold on the smoothed
+   intensities: the body is bright against air whatever the bias field does to tissue contrast.
+2. Clean the body mask: optionally drop everything above a crop plane (``crop_z_m``, e.g. just below
+   the bed plane, so only the hanging breast remains and the surface is capped there), keep the largest
+   connected component, close small gaps morphologically and fill enclosed holes (dark cysts, vessels).
+3. Tessellate with marching cubes (scikit-image) the smoothed image at the threshold, but only in a
+   band of a few voxels around the cleaned mask's boundary (inside it the field is +1, outside -1), so
+   the skin is placed with sub-voxel accuracy and no inner structure makes a surface. The volume is
+   padded with air, so the surface is closed at the crop plane and at the field of view.
+4. Map the vertices through the volume's affine to metres, repair into a watertight outward mesh
+   (:mod:`acquisition.mesh_repair`) and decimate (open3d quadric decimation) to at most ``max_faces``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy import ndimage
+from skimage.filters import threshold_otsu
+from skimage.measure import marching_cubes
+
+from acquisition.mesh_repair import MeshError, RepairedSurface, repair_surface
+from pipeline.params import param
+
+BAND_VOXELS = 2  # half-width of the band around the mask boundary where the image places the surface
+
+
+@dataclass(frozen=True)
+class SkinSurfaceParams:
+    """How the skin is segmented from an MRI volume and meshed."""
+
+    smoothing_m: float = param(0.001, lo=0.0, hi=0.01, doc="Gaussian sigma of the smoothing before the threshold, m")
+    closing_m: float = param(0.002, lo=0.0, hi=0.02, doc="radius of the morphological closing of the body mask, m")
+    crop_z_m: float | None = param(None, lo=-10.0, hi=10.0,
+                                   doc="keep only the body below this z of the volume's frame (m), capped there")
+    max_faces: int = param(100_000, lo=1_000, hi=5_000_000, doc="decimate the mesh to at most this many triangles")
+
+
+@dataclass(frozen=True, eq=False)
+class SkinSurface:
+    """The skin mesh (metres, the volume's world frame), the intensity threshold and the repairs done."""
+
+    vertices_m: np.ndarray
+    faces: np.ndarray
+    threshold: float
+    repairs: tuple[str, ...]
+
+
+def voxel_sizes_mm(affine_mm: np.ndarray) -> np.ndarray:
+    """Voxel size (mm) along the i, j, k array axes of a 4x4 voxel-to-mm affine."""
+    return np.linalg.norm(np.asarray(affine_mm, float)[:3, :3], axis=0)
+
+
+def body_mask(smoothed: np.ndarray, threshold: float, affine_mm: np.ndarray, params: SkinSurfaceParams) -> np.ndarray:
+    """The cleaned body mask of a smoothed (i, j, k) volume: threshold, crop, largest component, closing, fill."""
+    mask = smoothed > threshold
+    if params.crop_z_m is not None:
+        mask &= voxel_z_mm(affine_mm, mask.shape) <= params.crop_z_m * 1e3
+    components, count = ndimage.label(mask)
+    if count == 0:
+        raise MeshError("no voxel of the volume is above the air/tissue threshold (below the crop plane); "
+                        "check the volume and crop_z_m")
+    sizes = np.bincount(components.ravel())
+    sizes[0] = 0
+    mask = components == np.argmax(sizes)
+    radius = np.maximum(np.rint(params.closing_m * 1e3 / voxel_sizes_mm(affine_mm)).astype(int), 0)
+    if radius.any():
+        pad = tuple((int(r) + 1, int(r) + 1) for r in radius)
+        grid = np.ogrid[tuple(slice(-int(r), int(r) + 1) for r in radius)]
+        ball = sum((g / max(int(r), 1)) ** 2 for g, r in zip(grid, radius)) <= 1.0
+        mask = ndimage.binary_closing(np.pad(mask, pad), ball)[tuple(slice(p, -p) for p, _ in pad)]
+    return ndimage.binary_fill_holes(mask)
+
+
+def voxel_z_mm(affine_mm: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """World z (mm) of every voxel centre of an (i, j, k) volume, broadcastable to ``shape``."""
+    a = np.asarray(affine_mm, float)
+    i, j, k = np.ogrid[:shape[0], :shape[1], :shape[2]]
+    return a[2, 0] * i + a[2, 1] * j + a[2, 2] * k + a[2, 3]
+
+
+def surface_level(image: np.ndarray, mask: np.ndarray, affine_mm: np.ndarray) -> tuple[float, np.ndarray]:
+    """The intensity half-way between air and the outermost tissue, and the lightly smoothed image.
+
+    Air is the median outside the mask, the outer tissue (skin) the median of the mask's boundary layer;
+    their mean is the half-maximum of the air/skin step, where the boundary lies. The image is smoothed by
+    half a voxel (noise) rather than by ``smoothing_m``, which would blur the step and shift the surface.
+    """
+    light = ndimage.gaussian_filter(image, 0.5)
+    outer_layer = mask & ~ndimage.binary_erosion(mask)
+    air = float(np.median(light[~ndimage.binary_dilation(mask, iterations=BAND_VOXELS)]))
+    skin = float(np.median(light[outer_layer]))
+    return 0.5 * (air + skin), light
+
+
+def extract_skin_surface(image: np.ndarray, affine_mm: np.ndarray,
+                         params: SkinSurfaceParams | None = None) -> SkinSurface:
+    """Segment the skin of an MRI volume and mesh it.
+
+    Parameters
+    ----------
+    image : (I, J, K) intensities indexed like NIfTI data (i, j, k).
+    affine_mm : 4x4 map from voxel indices (i, j, k, 1) to world millimetres.
+    params : segmentation and meshing options.
+
+    Returns
+    -------
+    SkinSurface with vertices in metres of the world frame and outward-oriented faces.
+    """
+    params = params or SkinSurfaceParams()
+    image = np.asarray(image, dtype=np.float32)
+    if image.ndim != 3 or min(image.shape) < 4:
+        raise MeshError(f"an MRI volume must be 3D with at least 4 voxels per axis, got shape {image.shape}")
+    if not np.isfinite(image).all():
+        raise MeshError("the MRI volume contains NaN or infinite intensities; export it again")
+    affine_mm = np.asarray(affine_mm, float)
+    if not np.isfinite(affine_mm).all() or abs(np.linalg.det(affine_mm[:3, :3])) < 1e-12:
+        raise MeshError("the MRI volume's affine is singular or not finite; fix its header (voxel spacing, axes)")
+    sigma = params.smoothing_m * 1e3 / voxel_sizes_mm(affine_mm)
+    smoothed = ndimage.gaussian_filter(image, sigma) if params.smoothing_m > 0 else image
+    threshold = float(threshold_otsu(smoothed[::2, ::2, ::2]))
+    mask = body_mask(smoothed, threshold, affine_mm, params)
+
+    level, light = surface_level(image, mask, affine_mm)
+    field = np.clip((light - level) / level, -1.0, 1.0)
+    field[ndimage.binary_erosion(mask, iterations=BAND_VOXELS)] = 1.0
+    field[~ndimage.binary_dilation(mask, iterations=BAND_VOXELS)] = -1.0
+    if params.crop_z_m is not None:
+        field[np.broadcast_to(voxel_z_mm(affine_mm, mask.shape) > params.crop_z_m * 1e3, mask.shape)] = -1.0
+    field = np.pad(field, 1, constant_values=-1.0)
+    # scikit-image winds faces with normals towards decreasing values for a field high inside: flip them
+    vertices_ijk, faces, _, _ = marching_cubes(field, level=0.0, allow_degenerate=False)
+    faces = faces[:, ::-1]
+    vertices_mm = (vertices_ijk - 1.0) @ affine_mm[:3, :3].T + affine_mm[:3, 3]
+    if np.linalg.det(affine_mm[:3, :3]) < 0:  # a mirroring affine turns the winding inside out
+        faces = faces[:, ::-1]
+    surface = repair_surface(vertices_mm * 1e-3, faces, "MRI skin surface")
+    repairs = surface.repairs
+    if len(surface.faces) > params.max_faces:
+        surface = _decimate(surface, params.max_faces)
+        repairs = repairs + (f"decimated to {len(surface.faces)} triangles",)
+    return SkinSurface(surface.vertices, surface.faces, threshold, repairs)
+
+
+def _decimate(surface: RepairedSurface, max_faces: int) -> RepairedSurface:
+    """Quadric decimation (open3d) to at most ``max_faces`` triangles, repaired closed again."""
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(surface.vertices),
+                                     o3d.utility.Vector3iVector(surface.faces.astype(np.int32)))
+    mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=int(max_faces * 0.98))
+    return repair_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles), "decimated MRI skin surface")
