@@ -64,8 +64,7 @@ def breast_like_mesh(width_m: float = 0.14, height_m: float = 0.12, depth_m: flo
 class SyntheticScanParams:
     """How the synthetic raster is laid out and how noisy its measurements are (SI units)."""
 
-    x_range_m: tuple[float, float] = (-0.055, 0.055)   # raster lines at these phantom x (lower breast)
-    y_range_m: tuple[float, float] = (-0.050, 0.050)   # each line runs along phantom y
+    coverage: float = 0.75                             # raster spans this share of the footprint's half-widths
     line_spacing_m: float = 0.010
     frame_spacing_m: float = 0.001
     indentation_m: tuple[float, float] = (0.001, 0.003)  # centre-line indentation, uniform per frame
@@ -91,14 +90,17 @@ def _first_hit(scene: o3d.t.geometry.RaycastingScene, origins: np.ndarray, direc
 def raster_poses(vertices: np.ndarray, faces: np.ndarray, params: SyntheticScanParams,
                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """True probe poses ``phantom_T_probe`` (N, 4, 4) of a raster pressed into the mesh, and the
-    centre-line indentation of each (N,) m.
+    centre-line indentation of each (N,) m. The raster covers ``params.coverage`` of the mesh's x-y
+    footprint (the lower breast, seen from below): passes along y, spaced along x.
 
     Rays travel +z (up, into the hanging tissue) from below; the probe's z is the inward surface normal,
     its x is z cross the direction of travel (the image plane is across the line), as the planner does.
     """
     scene = _raycast_scene(vertices, faces)
-    xs = np.arange(params.x_range_m[0], params.x_range_m[1] + 1e-9, params.line_spacing_m)
-    ys = np.arange(params.y_range_m[0], params.y_range_m[1] + 1e-9, params.frame_spacing_m)
+    lo, hi = np.min(vertices, axis=0), np.max(vertices, axis=0)
+    centre, half = (lo + hi) / 2, params.coverage * (hi - lo) / 2
+    xs = np.arange(centre[0] - half[0], centre[0] + half[0] + 1e-9, params.line_spacing_m)
+    ys = np.arange(centre[1] - half[1], centre[1] + half[1] + 1e-9, params.frame_spacing_m)
     poses, depths = [], []
     for i, x in enumerate(xs):
         line_y = ys if i % 2 == 0 else ys[::-1]            # boustrophedon
@@ -115,7 +117,7 @@ def raster_poses(vertices: np.ndarray, faces: np.ndarray, params: SyntheticScanP
             poses.append(se3.make(np.column_stack([xa, np.cross(z, xa), z]), o + ti * np.array([0, 0, 1.0]) + d * z))
             depths.append(d)
     if not poses:
-        raise ValueError("the synthetic raster misses the mesh; choose x_range_m / y_range_m inside its footprint")
+        raise ValueError("the synthetic raster misses the mesh; increase coverage")
     return np.array(poses), np.array(depths)
 
 
@@ -196,3 +198,44 @@ def breast_like_landmarks() -> dict[str, np.ndarray]:
     centroid, and two skin fiducials (nipple, lateral)."""
     return {"lesion_1": np.array([0.015, 0.010, -0.055]), "cyst_1": np.array([-0.020, -0.012, -0.040]),
             "fiducial_nipple": np.array([0.012, 0.0, -0.085]), "fiducial_lateral": np.array([0.070, 0.0, -0.005])}
+
+
+@dataclass(frozen=True, eq=False)
+class SyntheticCase:
+    """A synthetic registration problem: the scan (truth included), the MRI skin and its landmarks."""
+
+    scan: Scan
+    vertices_m: np.ndarray
+    faces: np.ndarray
+    landmarks_m: dict[str, np.ndarray]
+    true_base_T_phantom: np.ndarray
+    surface_name: str
+
+
+def breast_mri_skin(seed: int = 0) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """The synthetic breast MRI's skin, segmented from its image (acquisition.skin_surface), cropped just
+    below the bed plane, with the MRI's landmarks: (vertices_m, faces, landmarks_m)."""
+    from acquisition.breast_mri import synthesize_breast_mri
+    from acquisition.skin_surface import SkinSurfaceParams, extract_skin_surface
+    mri = synthesize_breast_mri(seed=seed)
+    skin = extract_skin_surface(mri.image.transpose(2, 1, 0), mri.affine_mm, SkinSurfaceParams(crop_z_m=-0.002))
+    return skin.vertices_m, skin.faces, mri.landmarks_m
+
+
+def default_case(rng: np.random.Generator, surface: str = "ellipsoid", params: SyntheticScanParams = SyntheticScanParams(),
+                 assumed_base_T_phantom: np.ndarray | None = None, indentation: str = "line") -> SyntheticCase:
+    """The default-like registration case: a raster over the lower breast at the scene's true pose.
+
+    ``surface``: ``"ellipsoid"`` (:func:`breast_like_mesh`, fast) or ``"mri"`` (the synthetic breast
+    MRI's segmented skin, :func:`breast_mri_skin`). The assumed pose defaults to the true one.
+    """
+    if surface == "ellipsoid":
+        (vertices, faces), landmarks = breast_like_mesh(), breast_like_landmarks()
+    elif surface == "mri":
+        vertices, faces, landmarks = breast_mri_skin()
+    else:
+        raise ValueError(f"unknown synthetic surface {surface!r}; use 'ellipsoid' or 'mri'")
+    true = TRUE_BASE_T_PHANTOM
+    scan = synthetic_scan(vertices, faces, true if assumed_base_T_phantom is None else assumed_base_T_phantom, rng,
+                          true, params, indentation=indentation)
+    return SyntheticCase(scan, vertices, faces, landmarks, true, surface)
