@@ -88,7 +88,7 @@ def global_alignment(points_m: np.ndarray, outward_normals: np.ndarray, target: 
     goal_features = reg.compute_fpfh_feature(goal, search)
     o3d.utility.random.seed(int(seed) % 2**31)
     result = reg.registration_ransac_based_on_feature_matching(
-        source, goal, source_features, goal_features, True, 2 * voxel_m,
+        source, goal, source_features, goal_features, False, 2 * voxel_m,
         reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(2 * voxel_m)],
         reg.RANSACConvergenceCriteria(200_000, 0.999))

@@ -1,6 +1,6 @@
 """``rbus register``: register the scan's skin contacts to the MRI skin -> registration.json + report.
 
-The MRI skin comes from ``--mri`` (a mesh STL/OBJ/PLY, read in ``--units``) or the run's ``plan.h5``;
+The MRI skin comes from ``--mri`` (an MRI volume NIfTI/NRRD, segmented, or a mesh STL/OBJ/PLY read in ``--units``) or the run's ``plan.h5``;
 the starting pose from ``--base-T-phantom``, the plan, or the scan. Landmarks for the target registration
 error (simulation truth) come from ``--landmarks`` (JSON name -> [x, y, z] mm, or an rbus tissue model).
 """
@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.commands.plan import UNITS, load_surface_mesh, read_pose
+from acquisition.surface_io import UNIT_SCALE, load_surface
+from pipeline.commands.plan import read_pose
 from pipeline.config import load_config
 from pipeline.errors import InputError
 from pipeline.params import build, to_dict
@@ -27,8 +28,8 @@ HELP = "register the scan's skin contact points to the MRI skin mesh -> registra
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scan", type=Path, required=True, help="scan.h5 of the acquisition")
     parser.add_argument("--mri", type=Path, default=None,
-                        help="the MRI's skin mesh (STL/OBJ/PLY, MRI coordinates); default: the plan's surface")
-    parser.add_argument("--units", choices=tuple(UNITS), default="mm",
+                        help="the MRI (NIfTI/NRRD, skin segmented) or its skin mesh (STL/OBJ/PLY); default: the plan's surface")
+    parser.add_argument("--units", choices=tuple(UNIT_SCALE), default="mm",
                         help="length unit of --mri and --base-T-phantom (default mm)")
     parser.add_argument("--plan", type=Path, default=None,
                         help="plan.h5 (surface mesh and assumed base_T_phantom; default: next to --scan)")
@@ -68,8 +69,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {"start": args.start, "correct_indentation": False if args.no_indentation else None}
     table = {**to_dict(config.register), **{k: v for k, v in overrides.items() if v is not None}}
     config = dataclasses.replace(config, register=build(RegisterParams, table, "the command line", "register"))
-    surface = load_surface_mesh(args.mri, args.units) if args.mri is not None else None
-    base_T_phantom = read_pose(args.base_T_phantom, UNITS[args.units]) if args.base_T_phantom is not None else None
+    surface = load_surface(args.mri, args.units) if args.mri is not None else None
+    base_T_phantom = read_pose(args.base_T_phantom, UNIT_SCALE[args.units]) if args.base_T_phantom is not None else None
     landmarks = read_landmarks(args.landmarks) if args.landmarks is not None else None
     plan = args.plan if args.plan is not None else args.scan.parent / "plan.h5"
     out = args.out if args.out.suffix == ".json" else args.out / register_stage.REGISTRATION_FILE

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.commands.plan import UNITS, load_surface_mesh
+from acquisition.surface_io import UNIT_SCALE, load_surface
 from pipeline.commands.register import read_landmarks
 from pipeline.config import load_config
 from pipeline.errors import InputError
@@ -34,7 +34,7 @@ HELP = "registration success rate over random initial calibration errors (Monte 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scan", type=Path, default=None, help="scan.h5 with /ground_truth/base_T_phantom")
     parser.add_argument("--mri", type=Path, default=None, help="MRI skin mesh (default: the plan's surface)")
-    parser.add_argument("--units", choices=tuple(UNITS), default="mm", help="length unit of --mri (default mm)")
+    parser.add_argument("--units", choices=tuple(UNIT_SCALE), default="mm", help="length unit of --mri (default mm)")
     parser.add_argument("--plan", type=Path, default=None, help="plan.h5 (default: next to --scan)")
     parser.add_argument("--landmarks", type=Path, default=None, help="landmarks for TRE (JSON mm or tissue .h5)")
     parser.add_argument("--synthetic", choices=("mri", "ellipsoid"), default=None,
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         scan = read_scan(args.scan, with_ground_truth=True)
         plan_path = args.plan or args.scan.parent / "plan.h5"
         if args.mri is not None:
-            surface = load_surface_mesh(args.mri, args.units)
+            surface = load_surface(args.mri, args.units)
         elif plan_path.is_file():
             plan = read_plan(plan_path)
             surface = (plan.surface_vertices_m, plan.surface_faces)
