@@ -100,3 +100,12 @@ def run_stages(stages: list[Stage], config: RunConfig, out_dir: Path, force: boo
         say(f"[{k}/{len(stages)}] {stage.name}: done in {manifest['seconds']:.1f}s")
         done.append(stage.name)
     return done
+
+
+def main_job() -> list[Stage]:
+    """The stages of ``rbus run``, in order."""
+    from pipeline.stages import plan
+
+    return [
+        Stage("plan", plan.run, outputs=(plan.PLAN_FILE,), sections=("tissue", "plan", "placement")),
+    ]
