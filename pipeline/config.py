@@ -12,6 +12,7 @@ from pathlib import Path
 
 from acquisition.placement import PlacementParams
 from acquisition.planning import PlanParams
+from acquisition.tissue_models import TissueParams
 from acquisition.ultrasound import UltrasoundParams
 from pipeline.params import build, load_toml, param, section
 from reconstruction.reconstruct import ReconstructParams
@@ -26,6 +27,7 @@ class RunConfig:
     """Everything a run needs; sections are added by the stages."""
 
     seed: int = param(0, lo=0, hi=2**63 - 1, doc="seed of every numpy.random.Generator in the run")
+    tissue: TissueParams = section(TissueParams)
     plan: PlanParams = section(PlanParams)
     placement: PlacementParams = section(PlacementParams)
     ultrasound: UltrasoundParams = section(UltrasoundParams)
