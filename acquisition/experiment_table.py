@@ -4,11 +4,11 @@ A *summary* is what one scan contributes, over its SCAN-phase frames (arrays of 
 ``s_m`` arc length of the reference, ``c_mean`` mean confidence of the top section (eq. 3),
 ``adj_z_m`` / ``adj_theta_rad`` the accumulated servo adjustment, ``force_n`` contact normal force,
 ``indentation_m`` mean indentation of the lines in contact (0 when none), ``contact`` fraction of the
-aperture coupled; plus its ``path`` (1-4), ``servo`` (bool) and ``repetition``.
+aperture coupled; plus its ``path`` (1-4), ``mode`` (one of :data:`MODES`) and ``repetition``.
 
 Table entries average over every frame of every repetition (the paper's "average mean confidence over
 all frames"); maxima are over all of them; ``difference_pct`` is (with - without) / without · 100 of the
-mean confidence.
+mean confidence (``difference_pct_<mode>`` for further servo settings).
 """
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ import numpy as np
 
 from acquisition.planning import VARIANTS
 
+# "without": no servo; "with": the paper's PD servo; "with_pd_ff": PD + planned-surface feed-forward.
+MODES = ("without", "with", "with_pd_ff")
 SUMMARY_FIELDS = ("s_m", "c_mean", "adj_z_m", "adj_theta_rad", "force_n", "indentation_m", "contact")
 # A frame "has contact" when at least this share of the aperture is coupled.
 CONTACT_FRACTION = 0.5
@@ -44,14 +46,15 @@ def experiment_table(summaries: list[dict]) -> dict:
     paths = []
     for k in sorted({s["path"] for s in summaries}):
         entry: dict = {"path": int(k), "variant": VARIANTS[int(k)]}
-        for key, servo in (("without", False), ("with", True)):
-            runs = [s for s in summaries if s["path"] == k and bool(s["servo"]) == servo]
+        for mode in MODES:
+            runs = [s for s in summaries if s["path"] == k and s["mode"] == mode]
             if runs:
-                entry[key] = _stats(runs)
-        if "with" in entry and "without" in entry:
-            base = entry["without"]["mean_confidence"]
-            entry["difference_pct"] = (float((entry["with"]["mean_confidence"] - base) / base * 100)
-                                       if base > 0 else None)
+                entry[mode] = _stats(runs)
+        for mode in MODES[1:]:
+            if mode in entry and "without" in entry:
+                base = entry["without"]["mean_confidence"]
+                key = "difference_pct" if mode == "with" else f"difference_pct_{mode}"
+                entry[key] = float((entry[mode]["mean_confidence"] - base) / base * 100) if base > 0 else None
         paths.append(entry)
     return {"paths": paths}
 
@@ -62,12 +65,12 @@ def table_markdown(table: dict) -> str:
              "indentation mean (mm) | indentation max (mm) | frames with contact % |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for p in table["paths"]:
-        for key in ("without", "with"):
+        for key in MODES:
             if key not in p:
                 continue
             r = p[key]
-            diff = p.get("difference_pct")
-            diff_text = f"{diff:+.1f}" if key == "with" and diff is not None else ""
+            diff = p.get("difference_pct" if key == "with" else f"difference_pct_{key}")
+            diff_text = f"{diff:+.1f}" if diff is not None else ""
             lines.append(f"| {p['path']} | {p['variant']} | {key} | {r['mean_confidence']:.3f} | {diff_text} | "
                          f"{r['force_mean_n']:.2f} | {r['force_max_n']:.2f} | {r['indentation_mean_mm']:.2f} | "
                          f"{r['indentation_max_mm']:.2f} | {r['contact_frames_pct']:.0f} |")
@@ -91,8 +94,8 @@ def write_table(table: dict, out_dir: str | Path) -> tuple[Path, Path]:
 
 
 def plot_figures(summaries: list[dict], out_dir: str | Path, points: int = 300) -> list[Path]:
-    """One PNG per path like the paper's Figs. 4 and 6: mean confidence (without and with the servo),
-    z- and theta-adjustment against distance along the path, min-max band over repetitions."""
+    """One PNG per path like the paper's Figs. 4 and 6: mean confidence (each servo setting), z- and
+    theta-adjustment against distance along the path, min-max band over repetitions."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -104,8 +107,9 @@ def plot_figures(summaries: list[dict], out_dir: str | Path, points: int = 300) 
         s_max = min(float(r["s_m"].max()) for r in runs)
         grid = np.linspace(0.0, s_max, points)
         fig, axes = plt.subplots(3, 1, figsize=(7, 7.5), sharex=True)
-        for servo, colour, label in ((False, "tab:red", "without servo"), (True, "tab:blue", "with servo")):
-            group = [r for r in runs if bool(r["servo"]) == servo]
+        for mode, colour, label in (("without", "tab:red", "without servo"), ("with", "tab:blue", "with servo (PD)"),
+                                    ("with_pd_ff", "tab:green", "with servo (PD + feed-forward)")):
+            group = [r for r in runs if r["mode"] == mode]
             if not group:
                 continue
             for ax, field, scale in ((axes[0], "c_mean", 1.0), (axes[1], "adj_z_m", 1e3),
@@ -120,6 +124,7 @@ def plot_figures(summaries: list[dict], out_dir: str | Path, points: int = 300) 
         axes[0].legend(loc="lower right")
         axes[0].set_title(f"path {k}: {VARIANTS[int(k)]} (band: min-max over repetitions)")
         fig.tight_layout()
+        out_dir.mkdir(parents=True, exist_ok=True)
         path = out_dir / f"path{k}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)

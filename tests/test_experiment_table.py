@@ -10,7 +10,7 @@ from acquisition.experiment_table import experiment_table, plot_figures, table_m
 
 def _summary(path, servo, rep, c, force, indent_mm, contact=1.0, n=50):
     s = np.linspace(0, 0.1, n)
-    return {"path": path, "servo": servo, "repetition": rep, "s_m": s, "c_mean": np.full(n, c),
+    return {"path": path, "mode": "with" if servo else "without", "repetition": rep, "s_m": s, "c_mean": np.full(n, c),
             "adj_z_m": s * 0.01 * rep, "adj_theta_rad": np.zeros(n), "force_n": np.full(n, force),
             "indentation_m": np.full(n, indent_mm * 1e-3), "contact": np.full(n, contact)}
 
@@ -33,5 +33,7 @@ def test_table_shape_and_values(tmp_path):
     js, md = write_table(table, tmp_path)
     assert json.loads(js.read_text()) == table
     assert md.read_text().count("\n") == 4 and "+33.3" in table_markdown(table)
+    runs.append(dict(_summary(1, True, 0, 0.9, 1.0, 1.0), mode="with_pd_ff"))
+    assert experiment_table(runs)["paths"][0]["difference_pct_with_pd_ff"] == pytest.approx((0.9 - 0.45) / 0.45 * 100)
     pngs = plot_figures(runs, tmp_path)
     assert [p.name for p in pngs] == ["path1.png"] and pngs[0].stat().st_size > 10_000
