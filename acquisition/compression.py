@@ -18,7 +18,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def strain_profile(compliance_per_pa: np.ndarray, n_support: int, du_m: float, indentation_m: float,
                    max_strain: float, strain: np.ndarray) -> float:
     """Fill ``strain`` (K,) for a column sampled every ``du_m``; returns the stress in Pa.

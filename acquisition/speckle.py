@@ -25,7 +25,7 @@ _SCALE = 1.0 / float(1 << 20)
 _AMPLITUDE = float(np.sqrt(6.0))  # uniform on [-0.5, 0.5) times sqrt(6): variance 1/2 per component
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def cell_hash(ix: np.int64, iy: np.int64, iz: np.int64, seed: np.uint64) -> np.uint64:
     """64-bit hash of an integer cell index and a seed (murmur3 finaliser of a multiplicative mix)."""
     h = (np.uint64(ix + _OFFSET) * _M1) ^ (np.uint64(iy + _OFFSET) * _M2) ^ (np.uint64(iz + _OFFSET) * _M3) ^ seed
@@ -37,7 +37,7 @@ def cell_hash(ix: np.int64, iy: np.int64, iz: np.int64, seed: np.uint64) -> np.u
     return h
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def scatterer(x: float, y: float, z: float, inv_cell: float, seed: np.uint64, occupancy: float):
     """Complex amplitude (re, im) of the scatterer in the cell holding phantom point (x, y, z) m.
 
@@ -54,7 +54,7 @@ def scatterer(x: float, y: float, z: float, inv_cell: float, seed: np.uint64, oc
     return re, im
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _field(points: np.ndarray, inv_cell: float, seed: np.uint64, occupancy: float, out: np.ndarray) -> None:
     for n in range(points.shape[0]):
         re, im = scatterer(points[n, 0], points[n, 1], points[n, 2], inv_cell, seed, occupancy)

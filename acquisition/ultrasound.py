@@ -84,17 +84,23 @@ class SimulatedFrame:
     indentation_m: np.ndarray   # (columns,) face point depth below the undeformed skin (< 0: gap), m
 
 
-@numba.njit(cache=True, inline="always")
-def _label(labels, origin, inv_spacing, x, y, z):
-    i = int(math.floor((x - origin[0]) * inv_spacing[0] + 0.5))
-    j = int(math.floor((y - origin[1]) * inv_spacing[1] + 0.5))
-    k = int(math.floor((z - origin[2]) * inv_spacing[2] + 0.5))
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _voxel(labels, i, j, k):
+    """Label of voxel (i, j, k) (x, y, z indices); air outside the volume."""
     if i < 0 or j < 0 or k < 0 or k >= labels.shape[0] or j >= labels.shape[1] or i >= labels.shape[2]:
         return AIR
     return labels[k, j, i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _label(labels, origin, inv_spacing, x, y, z):
+    """Nearest-voxel label at a phantom point; air outside the volume."""
+    return _voxel(labels, int(math.floor((x - origin[0]) * inv_spacing[0] + 0.5)),
+                  int(math.floor((y - origin[1]) * inv_spacing[1] + 0.5)),
+                  int(math.floor((z - origin[2]) * inv_spacing[2] + 0.5)))
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _occupied(labels, origin, inv_spacing, x, y, z):
     """Trilinear interpolation of the tissue indicator (label != air) at a phantom point."""
     fx = (x - origin[0]) * inv_spacing[0]
@@ -104,22 +110,14 @@ def _occupied(labels, origin, inv_spacing, x, y, z):
     wx, wy, wz = fx - i0, fy - j0, fz - k0
     total = 0.0
     for dk in range(2):
-        k = k0 + dk
-        if k < 0 or k >= labels.shape[0]:
-            continue
         for dj in range(2):
-            j = j0 + dj
-            if j < 0 or j >= labels.shape[1]:
-                continue
             for di in range(2):
-                i = i0 + di
-                if i < 0 or i >= labels.shape[2] or labels[k, j, i] == AIR:
-                    continue
-                total += (wx if di else 1.0 - wx) * (wy if dj else 1.0 - wy) * (wz if dk else 1.0 - wz)
+                if _voxel(labels, i0 + di, j0 + dj, k0 + dk) != AIR:
+                    total += (wx if di else 1.0 - wx) * (wy if dj else 1.0 - wy) * (wz if dk else 1.0 - wz)
     return total
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _indentation(labels, origin, inv_spacing, step_m, points, direction, max_indentation_m, max_gap_m, out):
     """Signed depth of each face point below the skin along ``direction`` (< 0: a gap; -inf: none)."""
     for c in range(points.shape[0]):
@@ -142,14 +140,14 @@ def _indentation(labels, origin, inv_spacing, step_m, points, direction, max_ind
             prev_t, prev_v = t, v
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def _add_echo(re, im, n, c, amplitude, z, two_k0):
     if 0 <= n < re.shape[0]:
         re[n, c] += amplitude * math.cos(two_k0 * z)
         im[n, c] -= amplitude * math.sin(two_k0 * z)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _lens_reverberation(re, im, c, r_front, r_back, spacing_m, dz, two_k0):
     amplitude = r_front
     z = spacing_m
@@ -160,7 +158,7 @@ def _lens_reverberation(re, im, c, r_front, r_back, spacing_m, dz, two_k0):
         z += spacing_m
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_step, amplitude, occupancy_,
                   compliance, points, direction, indentation, gel_gap_m, dz, du, n_material, support_depth_m,
                   max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back, re, im, coupled,
@@ -184,7 +182,7 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
         first_tissue = -1
         n_support = n_u
         for k in range(n_u):
-            t = t_skin + k * du
+            t = t_skin + (k + 0.5) * du  # sample k is the segment [k du, (k + 1) du) below the skin
             lab = _label(labels, origin, inv_spacing, p[0] + t * direction[0], p[1] + t * direction[1],
                          p[2] + t * direction[2])
             if lab == AIR:
@@ -197,8 +195,9 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
                     first_tissue = k
                     if delta > 0.0:  # pressed in: the voxelised skin starts at the face, not below it
                         for kk in range(k):
-                            lab_u[kk] = lab
-                            comp_u[kk] = compliance[lab]
+                            if kk * du <= gel_gap_m:
+                                lab_u[kk] = lab
+                                comp_u[kk] = compliance[lab]
                 if lab == BONE and n_support == n_u:
                     n_support = k
             lab_u[k] = lab
