@@ -10,10 +10,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from acquisition.faults import FaultParams
 from acquisition.placement import PlacementParams
 from acquisition.planning import PlanParams
+from acquisition.reachability import ReachabilityParams
+from acquisition.scan_loop import ScanParams
+from acquisition.servo import ServoParams
 from acquisition.tissue_models import TissueParams
+from acquisition.trajectory import TrajectoryParams
 from acquisition.ultrasound import UltrasoundParams
+from pipeline.experiment import ExperimentParams
 from pipeline.params import build, load_toml, param, section
 from reconstruction.reconstruct import ReconstructParams
 from registration.register import RegisterParams
@@ -31,6 +37,12 @@ class RunConfig:
     plan: PlanParams = section(PlanParams)
     placement: PlacementParams = section(PlacementParams)
     ultrasound: UltrasoundParams = section(UltrasoundParams)
+    servo: ServoParams = section(ServoParams)
+    trajectory: TrajectoryParams = section(TrajectoryParams)
+    scan: ScanParams = section(ScanParams)
+    faults: FaultParams = section(FaultParams)
+    reachability: ReachabilityParams = section(ReachabilityParams)
+    experiment: ExperimentParams = section(ExperimentParams)
     register: RegisterParams = section(RegisterParams)
     reconstruct: ReconstructParams = section(ReconstructParams)
 

@@ -1,0 +1,239 @@
+"""The closed-loop acquisition (paper II.D, III.B): reference -> servo -> SAIP -> robot -> images.
+
+Three rates, one simulated clock:
+
+- physics (``robot.step``) at the simulation step (1 kHz by default), probe-tissue contact included;
+- the SAIP controller at the FRI period (5 ms): it reads the measured joints and returns torques for
+  the desired pose ``base_T_vs = base_T_ref · ref_T_adj``;
+- imaging at 24 Hz: the contact model's per-line indentation goes to the ultrasound simulator, the
+  frame to the confidence map, its features to the servo, which updates ``ref_T_adj``; the frame with
+  its measured pose (forward kinematics of the measured joints plus tracking noise) is appended to
+  ``scan.h5``.
+
+The loop only talks to the robot through an FRI-like interface (measure, send torques, advance) and to
+the scanner through an image source, as it would on hardware. Safety stops (lift off and retract): the
+image feed is not live for longer than ``image_timeout_s``; or, with the servo on, contact is lost for
+longer than ``contact_timeout_s`` while the servo is already at its deviation bound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from acquisition.faults import FaultSchedule
+from acquisition.image_source import ImageSource
+from acquisition.probe import ProbeParams
+from acquisition.servo import ServoParams, VisualServo, planar_parameters
+from acquisition.servo_features import FEATURE_NAMES, servo_features, top_section_rows
+from acquisition.surface_feedforward import SurfaceFeedforward
+from acquisition.trajectory import SERVO_ACTIVE, ExitTrajectory, Phase, ScanTrajectory
+from pipeline import se3
+from pipeline.params import param
+
+# Frames are recorded in these phases (the probe near or on the tissue).
+RECORDED_PHASES = (Phase.DESCEND, Phase.SETTLE, Phase.SCAN, Phase.LIFT)
+
+
+@dataclass(frozen=True)
+class ScanParams:
+    """Rates, tracking noise and safety stops of the closed loop."""
+
+    image_rate_hz: float = param(24.0, lo=1.0, hi=200.0, doc="ultrasound frame (and servo) rate, Hz")
+    tracking_noise_m: float = param(2e-4, lo=0.0, hi=0.01, doc="std of the tracked probe position per axis, m")
+    tracking_noise_rad: float = param(5e-4, lo=0.0, hi=0.1, doc="std of the tracked probe rotation per axis, rad")
+    start_clearance_m: float = param(0.05, lo=0.0, hi=0.5,
+                                     doc="the robot starts this far behind the hover pose along the probe axis, m")
+    contact_confidence: float = param(0.2, lo=0.0, hi=1.0, doc="top-section mean confidence below which contact is lost")
+    contact_timeout_s: float = param(1.5, lo=0.05, hi=60.0, doc="servo on: lost contact at the bound this long stops, s")
+    image_timeout_s: float = param(0.5, lo=0.05, hi=60.0, doc="no live image this long stops the scan, s")
+    black_level: int = param(8, lo=0, hi=254, doc="a frame whose brightest pixel is <= this is black")
+
+
+@dataclass
+class ScanResult:
+    """What a finished (or stopped) scan reports."""
+
+    stop_reason: str
+    n_frames: int
+    duration_s: float
+    summary: dict = field(default_factory=dict)
+
+
+FRAME_SCALARS = ("phase", "s_m", "image_valid", "tracking_valid", "c_mean", "e_c", "e_theta_rad", "mu_x_m", "mu_z_m",
+                 "dz_m", "dtheta_rad", "adj_x_m", "adj_z_m", "adj_theta_rad", "servo_limited", "contact_force_n",
+                 "contact_fraction")
+
+
+def frame_fields(probe: ProbeParams) -> dict:
+    """The per-frame fields of scan.h5 beyond image / base_T_probe / time: name -> (shape, dtype)."""
+    shape = (probe.rows, probe.columns)
+    fields = {"confidence": (shape, np.float32), "base_T_ref": ((4, 4), np.float64),
+              "base_T_vs": ((4, 4), np.float64), "contact_wrench": ((6,), np.float64),
+              "indentation_m": ((probe.columns,), np.float32), "coupled": ((probe.columns,), np.bool_),
+              "ground_truth/base_T_probe": ((4, 4), np.float64),
+              "ground_truth/base_T_phantom_now": ((4, 4), np.float64)}
+    fields.update({name: ((), np.float64) for name in FRAME_SCALARS})
+    return fields
+
+
+def tracking_noise(rng: np.random.Generator, sigma_m: float, sigma_rad: float) -> np.ndarray:
+    """A small rigid error: per-axis Gaussian translation (m) and rotation vector (rad). (4, 4)."""
+    return se3.make(Rotation.from_rotvec(rng.normal(0.0, sigma_rad, 3)).as_matrix(), rng.normal(0.0, sigma_m, 3))
+
+
+class ClosedLoopScan:
+    """One scan of a planned path.
+
+    Parameters
+    ----------
+    robot : FRI-like robot session (simulated): ``measure() -> (q, dq, tau_ext)``, ``send(tau)``,
+        ``step()`` one physics step, ``dt_s``, ``control_period_s``, ``probe_pose()`` (truth),
+        ``contact_state()`` -> (indentation per line (C,), flange wrench (6,), normal force N),
+        ``set_base_T_phantom(T)``; and ``forward_kinematics(q)`` of the robot model (the tracked pose).
+    controller : the SAIP controller: ``torques(q, dq, tau_ext, base_T_desired) -> (tau, log dict)``.
+    image_source : frames and confidence maps.
+    trajectory : the reference in time.
+    servo_params, scan_params : configuration.
+    feedforward : planned-surface feed-forward (the ``pd_ff`` controller), or None.
+    base_T_phantom : the TRUE phantom pose at the start (faults may move it).
+    faults : the fault schedule.
+    rng : one Generator for electronic and tracking noise.
+    """
+
+    def __init__(self, robot, controller, image_source: ImageSource, trajectory: ScanTrajectory,
+                 servo_params: ServoParams, scan_params: ScanParams, probe: ProbeParams,
+                 base_T_phantom: np.ndarray, faults: FaultSchedule, rng: np.random.Generator,
+                 feedforward: SurfaceFeedforward | None = None):
+        self.robot = robot
+        self.controller = controller
+        self.images = image_source
+        self.trajectory = trajectory
+        self.servo_params = servo_params
+        self.params = scan_params
+        self.probe = probe
+        self.base_T_phantom0 = np.asarray(base_T_phantom, float)
+        self.faults = faults
+        self.rng = rng
+        self.feedforward = feedforward
+        self.servo = VisualServo(servo_params, probe)
+        self.top_rows = top_section_rows(probe, servo_params.top_section_depth_m)
+
+    def run(self, on_frame=None, on_control=None, max_duration_s: float | None = None) -> ScanResult:
+        """Run to the end of the trajectory (or a safety stop). ``on_frame(dict)`` receives every recorded
+        frame (the scan.h5 frame fields), ``on_control(dict)`` every control row."""
+        robot, p = self.robot, self.params
+        period = robot.control_period_s
+        steps_per_control = max(1, int(round(period / robot.dt_s)))
+        image_period = 1.0 / p.image_rate_hz
+        reference = self.trajectory
+        ticks = np.arange(0.0, reference.duration_s + period / 2, period)
+        phases, refs, s_ref = reference.sample(ticks)
+        stop_reason = "completed"
+        next_image = 0.0
+        last_frame_t = None
+        last_live_t = 0.0
+        lost_since = None
+        n_frames = 0
+        k = 0
+        phantom_now = self.base_T_phantom0
+        summary: dict[str, list] = {name: [] for name in ("s_m", "c_mean", "adj_z_m", "adj_theta_rad", "force_n",
+                                                          "indentation_m", "contact")}
+        limit = reference.duration_s if max_duration_s is None else min(max_duration_s, reference.duration_s)
+        measured_pose = None
+        while k < len(ticks) and ticks[k] <= limit:
+            t = ticks[k]
+            phase = Phase(int(phases[k]))
+            shifted = self.faults.phantom_offset(t) @ self.base_T_phantom0
+            if not np.array_equal(shifted, phantom_now):
+                phantom_now = shifted
+                robot.set_base_T_phantom(phantom_now)
+            q, dq, tau_ext = robot.measure()
+            ref_T_adj = self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4)
+            base_T_ref = refs[k]
+            base_T_vs = base_T_ref @ ref_T_adj
+            tau, log = self.controller.torques(q, dq, tau_ext, base_T_vs)
+            robot.send(tau)
+            if on_control is not None:
+                on_control({"time": t, "q": q, "dq": dq, "tau": tau, **log})
+            if t + 1e-9 >= next_image and phase != Phase.DONE:
+                next_image += image_period
+                frame = self._image(t, phase, s_ref[k], q, base_T_ref, base_T_vs, phantom_now, last_frame_t,
+                                    measured_pose)
+                if frame["image_valid"]:
+                    last_live_t = t
+                if frame["tracking_valid"]:
+                    measured_pose = frame["base_T_probe"]
+                last_frame_t = t
+                if phase in RECORDED_PHASES:
+                    n_frames += 1
+                    if on_frame is not None:
+                        on_frame(frame)
+                if phase == Phase.SCAN:
+                    for name, key in (("s_m", "s_m"), ("c_mean", "c_mean"), ("adj_z_m", "adj_z_m"),
+                                      ("adj_theta_rad", "adj_theta_rad"), ("force_n", "contact_force_n"),
+                                      ("contact", "contact_fraction")):
+                        summary[name].append(frame[key])
+                    pressed = frame["indentation_m"][frame["coupled"]]
+                    summary["indentation_m"].append(float(np.mean(np.maximum(pressed, 0.0))) if len(pressed) else 0.0)
+                    reason = self._stop_reason(t, frame, last_live_t)
+                    lost = frame["c_mean"] < p.contact_confidence and frame["servo_limited"]
+                    lost_since = (lost_since if lost_since is not None else t) if lost else None
+                    if reason is None and self.servo_params.enabled and lost_since is not None \
+                            and t - lost_since > p.contact_timeout_s:
+                        reason = "contact lost (servo at its bound)"
+                    if reason is not None:
+                        stop_reason = reason
+                        exit_ = ExitTrajectory(base_T_vs, reference.base_T_start, t, reference.params)
+                        tail = np.arange(t + period, exit_.end_s + period / 2, period)
+                        new_phases, new_refs, _ = exit_.sample(tail)
+                        ticks = np.concatenate([ticks[:k + 1], tail])
+                        phases = np.concatenate([phases[:k + 1], new_phases])
+                        refs = np.concatenate([refs[:k + 1], new_refs])
+                        s_ref = np.concatenate([s_ref[:k + 1], np.full(len(tail), s_ref[k])])
+                        self.servo.reset(np.eye(4))
+                        limit = ticks[-1]
+            for _ in range(steps_per_control):
+                robot.step()
+            k += 1
+        return ScanResult(stop_reason=stop_reason, n_frames=n_frames, duration_s=float(ticks[min(k, len(ticks) - 1)]),
+                          summary={name: np.asarray(v, float) for name, v in summary.items()})
+
+    def _stop_reason(self, t: float, frame: dict, last_live_t: float) -> str | None:
+        if t - last_live_t > self.params.image_timeout_s:
+            return "image feed lost"
+        return None
+
+    def _image(self, t, phase, s_m, q, base_T_ref, base_T_vs, phantom_now, last_frame_t, measured_pose) -> dict:
+        """Acquire, compute features, step the servo and return the frame's fields."""
+        robot, p = self.robot, self.params
+        indentation, wrench, force = robot.contact_state()
+        true_pose = robot.probe_pose()
+        src = self.images.frame(phantom_now, true_pose, indentation, self.rng,
+                                dropout=self.faults.image_dropout(t))
+        f = servo_features(src.confidence, self.probe, self.top_rows, self.servo_params.c_set)
+        tracking_valid = not self.faults.tracking_lost(t)
+        tracked = robot.forward_kinematics(q) @ tracking_noise(self.rng, p.tracking_noise_m, p.tracking_noise_rad)
+        if not tracking_valid:
+            tracked = measured_pose if measured_pose is not None else tracked
+        dz = dtheta = 0.0
+        limited = False
+        if self.servo_params.enabled and phase in SERVO_ACTIVE and src.valid:
+            dt = t - last_frame_t if last_frame_t is not None else 1.0 / p.image_rate_hz
+            ff = (self.feedforward.rate(s_m, phase == Phase.SCAN) if self.feedforward is not None else (0.0, 0.0))
+            step = self.servo.step(f, dt, ff)
+            dz, dtheta, limited = step.dz_m, step.dtheta_rad, step.limited
+            base_T_vs = base_T_ref @ step.ref_T_adj
+        adj_x, adj_z, adj_theta = planar_parameters(self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4))
+        frame = {"image": src.image, "confidence": src.confidence, "base_T_probe": tracked, "time": t,
+                 "base_T_ref": base_T_ref, "base_T_vs": base_T_vs, "contact_wrench": wrench,
+                 "indentation_m": np.where(np.isfinite(src.indentation_m), src.indentation_m, -1.0),
+                 "coupled": src.coupled, "ground_truth/base_T_probe": true_pose,
+                 "ground_truth/base_T_phantom_now": phantom_now,
+                 "phase": int(phase), "s_m": s_m, "image_valid": src.valid, "tracking_valid": tracking_valid,
+                 "dz_m": dz, "dtheta_rad": dtheta, "adj_x_m": adj_x, "adj_z_m": adj_z, "adj_theta_rad": adj_theta,
+                 "servo_limited": limited, "contact_force_n": force, "contact_fraction": float(np.mean(src.coupled))}
+        frame.update(dict(zip(FEATURE_NAMES, f.as_array())))
+        return frame
