@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from acquisition.planning import PATH_KINDS, PlanParams
+from acquisition.surface_io import UNIT_SCALE, load_surface
 from pipeline import se3
 from pipeline.config import load_config
 from pipeline.errors import InputError
@@ -22,14 +23,13 @@ from pipeline.params import build, to_dict
 from pipeline.stages import plan as plan_stage
 
 HELP = "plan the probe path on a tissue surface (config's tissue model, or --surface FILE) -> plan.h5"
-UNITS = {"mm": 1e-3, "m": 1.0}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, help="run config TOML (default: built-in)")
     parser.add_argument("--surface", type=Path, default=None,
                         help="plan on this mesh (STL/OBJ/PLY) or MRI (NIfTI/NRRD) instead of the config's tissue")
-    parser.add_argument("--units", choices=tuple(UNITS), default="mm",
+    parser.add_argument("--units", choices=tuple(UNIT_SCALE), default="mm",
                         help="length unit of --surface and of --base-T-phantom's translation (default mm)")
     parser.add_argument("--out", type=Path, required=True,
                         help="output folder (gets plan.h5 and run.rrd), or a .h5 file (run.rrd next to it)")
@@ -55,10 +55,10 @@ def run(args: argparse.Namespace) -> int:
     config = dataclasses.replace(config, plan=build(PlanParams, table, "the command line", "plan"))
     base_T_phantom = None
     if args.base_T_phantom is not None:
-        base_T_phantom = read_pose(args.base_T_phantom, UNITS[args.units])
+        base_T_phantom = read_pose(args.base_T_phantom, UNIT_SCALE[args.units])
     surface, name = None, ""
     if args.surface is not None:
-        surface, name = load_surface_mesh(args.surface, args.units), args.surface.name
+        surface, name = load_surface(args.surface, args.units), args.surface.name
     out_dir, plan_file = (args.out.parent, args.out) if args.out.suffix == ".h5" else (args.out, None)
     plan_stage.run(config, out_dir, surface=surface, surface_name=name, base_T_phantom=base_T_phantom,
                    plan_file=plan_file)
@@ -67,15 +67,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _mm_to_m(value: float | None) -> float | None:
     return None if value is None else value * 1e-3
-
-
-def load_surface_mesh(path: Path, units: str) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices_m (V, 3), faces (F, 3)) of a user's surface file."""
-    import trimesh
-    if not path.is_file():
-        raise InputError(f"surface file {path} does not exist")
-    mesh = trimesh.load(path, force="mesh")
-    return np.asarray(mesh.vertices, float) * UNITS[units], np.asarray(mesh.faces, np.int64)
 
 
 def read_pose(path: Path, metres_per_unit: float) -> np.ndarray:
