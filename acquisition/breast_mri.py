@@ -29,6 +29,7 @@ import numpy as np
 from scipy import ndimage
 
 from acquisition.tissue import LABEL, TISSUE_NAMES
+from acquisition.tissue_rerun import TISSUE_COLOURS
 from pipeline.params import param
 
 # T1-weighted intensities (arbitrary units) per tissue: fat bright, glandular intermediate, muscle darker,
@@ -38,8 +39,6 @@ T1_INTENSITY = {"air": 0.0, "skin": 520.0, "fat": 900.0, "fibroglandular": 430.0
 RANDOM_FIELD_SPACING_M = 0.003  # grid of the fibroglandular random field
 RANDOM_FIELD_SMOOTHING_M = 0.0045  # its correlation length
 PSF_SIGMA_M = 0.0004  # image blur (point-spread function), Gaussian sigma
-LABEL_COLOURS = {"air": (0, 0, 0), "skin": (177, 122, 101), "fat": (230, 220, 70), "fibroglandular": (216, 101, 79),
-                 "cyst": (80, 140, 230), "lesion": (200, 30, 200), "muscle": (192, 104, 88), "bone": (241, 214, 145)}
 
 
 @dataclass(frozen=True)
@@ -289,8 +288,10 @@ def write_breast_mri(out_dir: str | Path, params: BreastMRIParams | None = None,
         img.set_sform(mri.affine_mm, code="scanner")
         nib.save(img, path)
     lines = ["# rbus synthetic breast MRI labels: value name R G B A"]
-    for name, (r, g, b) in LABEL_COLOURS.items():
-        lines.append(f"{LABEL[name]} {name} {r} {g} {b} {0 if name == 'air' else 255}")
+    for value in np.unique(mri.labels):
+        name = TISSUE_NAMES[value]
+        r, g, b = TISSUE_COLOURS[name]
+        lines.append(f"{value} {name} {r} {g} {b} {0 if name == 'air' else 255}")
     files.color_table.write_text("\n".join(lines) + "\n")
     files.landmarks.write_text(json.dumps({k: [round(float(c) * 1e3, 4) for c in v]
                                            for k, v in mri.landmarks_m.items()}, indent=1) + "\n")
