@@ -117,3 +117,42 @@ def test_make_plan_refuses_non_rigid_pose_and_keeps_truth_apart(dome_stl):
         make_plan(vertices, mesh.faces, PlanParams(), sheared)
     with pytest.raises(PlanError):
         make_plan(vertices, mesh.faces, PlanParams(path="raster"), np.eye(4))
+
+
+def test_plan_on_an_mri_volume(tmp_path):
+    """A NIfTI volume (bright ellipsoid hanging below z = 0, 1 mm voxels) plans like a mesh."""
+    import nibabel as nib
+    shape = (70, 70, 60)
+    affine = np.diag([1.0, 1.0, 1.0, 1.0])
+    affine[:3, 3] = [-35.0, -35.0, -58.0]                     # mm: voxel (i, j, k) -> x, y, z
+    i, j, k = np.indices(shape)
+    x, y, z = i - 35.0, j - 35.0, k - 58.0
+    body = (x / 28) ** 2 + (y / 24) ** 2 + ((z + 5) / 45) ** 2 <= 1
+    rng = np.random.default_rng(0)
+    image = np.where(body, 300.0, 10.0) + rng.normal(0, 5, shape)
+    nib.save(nib.Nifti1Image(image.astype(np.float32), affine), tmp_path / "mri.nii.gz")
+    assert main(["plan", "--surface", str(tmp_path / "mri.nii.gz"), "--path", "line", "--out", str(tmp_path)]) == 0
+    plan = read_plan(tmp_path / "plan.h5")
+    p = plan.phantom_T_probe[:, :3, 3] * 1e3
+    # The line runs along x (the longer axis) over the ellipsoid's underside, within a voxel of it.
+    assert np.ptp(p[:, 0]) > 40 and np.abs(p[:, 1]).max() < 1.0
+    ellipsoid = (p[:, 0] / 28) ** 2 + (p[:, 1] / 24) ** 2 + ((p[:, 2] + 5) / 45) ** 2
+    assert np.abs(np.sqrt(ellipsoid) - 1).max() * 24 < 1.5
+
+
+def test_plan_from_config_places_the_tissue_with_the_seeded_calibration_error(tmp_path):
+    """`rbus plan --config FILE --out DIR`: the config's tissue model, planned with the ASSUMED pose."""
+    config = tmp_path / "run.toml"
+    config.write_text('seed = 5\n[plan]\npath = "line"\nvariant = 3\n'
+                      '[placement]\ncalibration_error_mm = 2.0\ncalibration_error_deg = 1.0\n')
+    assert main(["plan", "--config", str(config), "--out", str(tmp_path / "a")]) == 0
+    assert main(["plan", "--config", str(config), "--out", str(tmp_path / "b")]) == 0
+    a = read_plan(tmp_path / "a" / "plan.h5", with_ground_truth=True)
+    b = read_plan(tmp_path / "b" / "plan.h5", with_ground_truth=True)
+    assert np.array_equal(a.base_T_probe, b.base_T_probe)                    # same seed, same plan
+    assert np.allclose(a.true_base_T_phantom, se3.make(translation=[0.55, 0.0, 0.80]))
+    dt, dr = se3.distance(a.true_base_T_phantom, a.base_T_phantom)
+    assert dt == pytest.approx(0.002, abs=1e-12) and dr == pytest.approx(np.deg2rad(1.0), abs=1e-12)
+    assert np.allclose(a.base_T_probe, a.base_T_phantom @ a.phantom_T_probe, atol=1e-12)
+    assert a.variant == 3 and np.ptp(a.phantom_T_probe[:, 2, 3]) < 1e-15
+    assert (tmp_path / "a" / "run.rrd").is_file()
