@@ -1,0 +1,124 @@
+"""``rbus register`` and ``rbus register-montecarlo`` end to end on small files."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline import cli, se3
+from pipeline.cli import main
+from pipeline.store.plan import Plan, write_plan
+from registration.register import ASSUMED_POSE_ATTR
+from registration.synthetic_scan import SyntheticScanParams, default_case, raster_poses, write_scan
+
+SMALL = SyntheticScanParams(frame_spacing_m=0.004, line_spacing_m=0.012, tracking_noise_m=0.0001)  # few frames: less noise
+
+
+@pytest.fixture(autouse=True)
+def register_commands_only(monkeypatch):
+    """The CLI with only the commands under test, so these tests do not depend on every other
+    command module importing (the real discovery is tested in test_cli.py)."""
+    modules = [(name, importlib.import_module(f"pipeline.commands.{name.replace('-', '_')}"))
+               for name in ("register", "register-montecarlo")]
+    monkeypatch.setattr(cli, "_command_modules", lambda: iter(modules))
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A small synthetic scan (assumed pose off by 6 mm / 6 deg), its skin as STL (mm), landmarks (JSON mm)."""
+    root = tmp_path_factory.mktemp("register")
+    rng = np.random.default_rng(0)
+    case = default_case(rng, "ellipsoid", SMALL)
+    assumed = case.true_base_T_phantom @ se3.random_perturbation(rng, 0.006, np.deg2rad(6.0))
+    scan = dataclasses.replace(case.scan, attrs={**case.scan.attrs, ASSUMED_POSE_ATTR: json.dumps(assumed.tolist())})
+    write_scan(root / "scan.h5", scan)
+    trimesh.Trimesh(case.vertices_m * 1e3, case.faces).export(root / "skin.stl")
+    (root / "landmarks.json").write_text(json.dumps({k: (1e3 * v).tolist() for k, v in case.landmarks_m.items()}))
+    truthless = dataclasses.replace(scan, ground_truth={})
+    write_scan(root / "user_scan.h5", truthless)
+    return root, case, assumed
+
+
+def test_register_end_to_end(files):
+    root, case, assumed = files
+    out = root / "out" / "registration.json"
+    code = main(["register", "--scan", str(root / "scan.h5"), "--mri", str(root / "skin.stl"),
+                 "--landmarks", str(root / "landmarks.json"), "--out", str(out)])
+    assert code == 0
+    doc = json.loads(out.read_text())
+    mri_T_base = np.array(doc["mri_T_base"])
+    se3.check_rigid(mri_T_base)
+    assert doc["status"] == "registered" and doc["success"]
+    assert doc["initial_pose_error"]["translation_mm"] == pytest.approx(6.0, rel=1e-6)
+    assert doc["pose_error"]["translation_mm"] < 0.5 and doc["pose_error"]["rotation_deg"] < 0.5
+    assert all(v["tre_mm"] < 1.0 for v in doc["tre_mm"].values())
+    assert doc["surface_distance_after"]["p95_mm"] < doc["surface_distance_before"]["p95_mm"]
+    assert doc["unavailable"] == {}
+    report = (root / "out" / "registration.md").read_text()
+    assert "recovered calibration error" in report and "lesion_1" in report
+    for name in doc["figures"].values():
+        assert (root / "out" / name).stat().st_size > 10_000
+    assert (root / "out" / "run.rrd").stat().st_size > 0
+
+
+def test_without_simulation_truth_the_report_says_what_it_cannot_give(files):
+    root, _, _ = files
+    out = root / "user" / "registration.json"
+    assert main(["register", "--scan", str(root / "user_scan.h5"), "--mri", str(root / "skin.stl"),
+                 "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["status"] == "registered"
+    assert {"pose_error", "tre_mm", "success"} <= set(doc["unavailable"])
+    assert "pose_error" not in doc and "tre_mm" not in doc
+    report = (root / "user" / "registration.md").read_text()
+    assert "## Not available" in report and "no simulation truth" in report
+
+
+def test_defaults_come_from_the_plan(files, tmp_path):
+    """Without --mri, the plan next to the scan gives the skin mesh and the assumed pose."""
+    root, case, assumed = files
+    phantom_T_probe, _ = raster_poses(case.vertices_m, case.faces, SMALL, np.random.default_rng(1))
+    n = len(phantom_T_probe)
+    write_plan(tmp_path / "plan.h5", Plan(base_T_probe=assumed @ phantom_T_probe, phantom_T_probe=phantom_T_probe,
+                                          s=np.arange(n) * 0.004, segment=np.zeros(n, np.int64),
+                                          surface_vertices_m=case.vertices_m, surface_faces=case.faces,
+                                          base_T_phantom=assumed, path_kind="raster", path_params={},
+                                          variant=1, variant_name="as planned"))
+    (tmp_path / "scan.h5").write_bytes((root / "scan.h5").read_bytes())
+    assert main(["register", "--scan", str(tmp_path / "scan.h5"), "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "registration.json").read_text())
+    assert doc["inputs"]["mri_mesh"].endswith("plan.h5 /surface")
+    assert doc["inputs"]["assumed_base_T_phantom"].endswith("plan.h5 /base_T_phantom")
+    assert doc["success"]
+
+
+def test_bad_inputs_fail_with_one_line(files, tmp_path, capsys):
+    root, _, _ = files
+    assert main(["register", "--scan", str(tmp_path / "missing.h5"), "--mri", str(root / "skin.stl"),
+                 "--out", str(tmp_path / "r.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["register", "--scan", str(root / "scan.h5"), "--mri", str(tmp_path / "nope.stl"),
+                 "--out", str(tmp_path / "r.json")]) == 2
+    assert "nope.stl" in capsys.readouterr().err
+    bad = tmp_path / "landmarks.json"
+    bad.write_text(json.dumps({"lesion": [1, 2]}))
+    assert main(["register", "--scan", str(root / "scan.h5"), "--mri", str(root / "skin.stl"),
+                 "--landmarks", str(bad), "--out", str(tmp_path / "r.json")]) == 2
+    assert "three finite numbers" in capsys.readouterr().err
+
+
+def test_montecarlo_command_writes_json_and_figure(files, tmp_path):
+    root, _, _ = files
+    code = main(["register-montecarlo", "--scan", str(root / "scan.h5"), "--mri", str(root / "skin.stl"),
+                 "--landmarks", str(root / "landmarks.json"), "--trials", "4", "--out", str(tmp_path)])
+    assert code == 0
+    result = json.loads((tmp_path / "montecarlo.json").read_text())
+    assert result["trials"] == 4 and len(result["results"]) == 4
+    assert result["success_rate"] == 1.0
+    assert all(r["initial_translation_mm"] <= 10.0 and r["initial_rotation_deg"] <= 10.0 for r in result["results"])
+    assert (tmp_path / "montecarlo.png").stat().st_size > 10_000
