@@ -17,6 +17,7 @@ import rerun as rr
 
 from acquisition.placement import assumed_base_T_phantom, true_base_T_phantom
 from acquisition.planning import VARIANTS, PlanParams, apply_variant, plan_path
+from acquisition.tissue_models import load_tissue_model
 from pipeline import se3
 from pipeline.config import RunConfig
 from pipeline.params import to_dict
@@ -52,7 +53,6 @@ def run(config: RunConfig, out_dir: str | Path, *, surface: tuple[np.ndarray, np
     log to ``out_dir/run.rrd``. Returns the plan file's path (default ``out_dir/plan.h5``)."""
     out_dir = Path(out_dir)
     if surface is None:
-        from acquisition.tissue_models import load_tissue_model
         tissue = load_tissue_model(config)
         surface = (tissue.surface_vertices_m, tissue.surface_faces)
         surface_name = tissue.name
@@ -72,7 +72,8 @@ def run(config: RunConfig, out_dir: str | Path, *, surface: tuple[np.ndarray, np
 
 
 def log_plan(rec: rr.RecordingStream, plan: Plan) -> None:
-    """Log the surface at its assumed pose, the path (one line strip per pass) and every waypoint frame."""
+    """Log the surface at its assumed pose, the path (one line strip per pass), every waypoint's frame as
+    axes (x red, y green, z blue) and the reference probe frame per waypoint on the ``waypoint`` timeline."""
     vertices = se3.apply(plan.base_T_phantom, plan.surface_vertices_m)
     rec.log("world/plan/surface", rr.Mesh3D(vertex_positions=vertices, triangle_indices=plan.surface_faces,
                                             albedo_factor=[230, 190, 160, 160]), static=True)
@@ -84,3 +85,7 @@ def log_plan(rec: rr.RecordingStream, plan: Plan) -> None:
     rec.log("world/plan/frames", rr.Arrows3D(origins=np.repeat(positions, 3, axis=0), vectors=axes,
                                              colors=colors), static=True)
     rec.log("world/plan/waypoints", rr.Points3D(positions, radii=0.0008, colors=[40, 120, 230]), static=True)
+    # The reference probe pose stepping through the plan on the `waypoint` timeline.
+    rec.log("world/plan/probe", rr.TransformAxes3D(axis_length=2 * AXIS_LENGTH_M), static=True)
+    rec.send_columns("world/plan/probe", indexes=[rr.TimeColumn("waypoint", sequence=np.arange(len(plan)))],
+                     columns=rr.Transform3D.columns(translation=positions, mat3x3=plan.base_T_probe[:, :3, :3]))
