@@ -55,23 +55,26 @@ def voxel_sizes_mm(affine_mm: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.asarray(affine_mm, float)[:3, :3], axis=0)
 
 
-def body_mask(smoothed: np.ndarray, threshold: float, affine_mm: np.ndarray, params: SkinSurfaceParams) -> np.ndarray:
-    """The cleaned body mask of a smoothed (i, j, k) volume: threshold, crop, largest component, closing, fill."""
+def largest_body(smoothed: np.ndarray, threshold: float, below_crop: np.ndarray | None) -> np.ndarray:
+    """The largest connected component of ``smoothed > threshold`` (below the crop plane)."""
     mask = smoothed > threshold
-    if params.crop_z_m is not None:
-        mask &= voxel_z_mm(affine_mm, mask.shape) <= params.crop_z_m * 1e3
+    if below_crop is not None:
+        mask &= below_crop
     components, count = ndimage.label(mask)
     if count == 0:
         raise MeshError("no voxel of the volume is above the air/tissue threshold (below the crop plane); "
                         "check the volume and crop_z_m")
     sizes = np.bincount(components.ravel())
     sizes[0] = 0
-    mask = components == np.argmax(sizes)
-    radius = np.maximum(np.rint(params.closing_m * 1e3 / voxel_sizes_mm(affine_mm)).astype(int), 0)
-    if radius.any():
-        pad = tuple((int(r) + 1, int(r) + 1) for r in radius)
-        grid = np.ogrid[tuple(slice(-int(r), int(r) + 1) for r in radius)]
-        ball = sum((g / max(int(r), 1)) ** 2 for g, r in zip(grid, radius)) <= 1.0
+    return components == np.argmax(sizes)
+
+
+def close_and_fill(mask: np.ndarray, radius_voxels: np.ndarray) -> np.ndarray:
+    """Morphological closing by an ellipsoid of ``radius_voxels`` (per axis), then 3D hole filling."""
+    if np.any(radius_voxels > 0):
+        pad = tuple((int(r) + 1, int(r) + 1) for r in radius_voxels)
+        grid = np.ogrid[tuple(slice(-int(r), int(r) + 1) for r in radius_voxels)]
+        ball = sum((g / max(int(r), 1)) ** 2 for g, r in zip(grid, radius_voxels)) <= 1.0
         mask = ndimage.binary_closing(np.pad(mask, pad), ball)[tuple(slice(p, -p) for p, _ in pad)]
     return ndimage.binary_fill_holes(mask)
 
@@ -83,7 +86,7 @@ def voxel_z_mm(affine_mm: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray
     return a[2, 0] * i + a[2, 1] * j + a[2, 2] * k + a[2, 3]
 
 
-def surface_level(image: np.ndarray, mask: np.ndarray, affine_mm: np.ndarray) -> tuple[float, np.ndarray]:
+def surface_level(image: np.ndarray, mask: np.ndarray) -> tuple[float, np.ndarray]:
     """The intensity half-way between air and the outermost tissue, and the lightly smoothed image.
 
     Air is the median outside the mask, the outer tissue (skin) the median of the mask's boundary layer;
@@ -120,22 +123,32 @@ def extract_skin_surface(image: np.ndarray, affine_mm: np.ndarray,
     affine_mm = np.asarray(affine_mm, float)
     if not np.isfinite(affine_mm).all() or abs(np.linalg.det(affine_mm[:3, :3])) < 1e-12:
         raise MeshError("the MRI volume's affine is singular or not finite; fix its header (voxel spacing, axes)")
-    sigma = params.smoothing_m * 1e3 / voxel_sizes_mm(affine_mm)
-    smoothed = ndimage.gaussian_filter(image, sigma) if params.smoothing_m > 0 else image
+    voxel_mm = voxel_sizes_mm(affine_mm)
+    smoothed = ndimage.gaussian_filter(image, params.smoothing_m * 1e3 / voxel_mm) if params.smoothing_m > 0 else image
     threshold = float(threshold_otsu(smoothed[::2, ::2, ::2]))
-    mask = body_mask(smoothed, threshold, affine_mm, params)
+    below_crop = None
+    if params.crop_z_m is not None:
+        below_crop = np.broadcast_to(voxel_z_mm(affine_mm, image.shape) <= params.crop_z_m * 1e3, image.shape)
+    body = largest_body(smoothed, threshold, below_crop)
 
-    level, light = surface_level(image, mask, affine_mm)
+    # everything else happens in the body's bounding box, grown by what closing and the band reach
+    radius = np.maximum(np.rint(params.closing_m * 1e3 / voxel_mm).astype(int), 0)
+    grow = radius + BAND_VOXELS + 2
+    box = tuple(slice(max(int(ix.min()) - g, 0), min(int(ix.max()) + g + 1, n))
+                for ix, g, n in zip(np.nonzero(body), grow, image.shape))
+    mask = close_and_fill(body[box], radius)
+    level, light = surface_level(image[box], mask)
     field = np.clip((light - level) / level, -1.0, 1.0)
     field[ndimage.binary_erosion(mask, iterations=BAND_VOXELS)] = 1.0
     field[~ndimage.binary_dilation(mask, iterations=BAND_VOXELS)] = -1.0
-    if params.crop_z_m is not None:
-        field[np.broadcast_to(voxel_z_mm(affine_mm, mask.shape) > params.crop_z_m * 1e3, mask.shape)] = -1.0
+    if below_crop is not None:
+        field[~below_crop[box]] = -1.0
     field = np.pad(field, 1, constant_values=-1.0)
     # scikit-image winds faces with normals towards decreasing values for a field high inside: flip them
     vertices_ijk, faces, _, _ = marching_cubes(field, level=0.0, allow_degenerate=False)
     faces = faces[:, ::-1]
-    vertices_mm = (vertices_ijk - 1.0) @ affine_mm[:3, :3].T + affine_mm[:3, 3]
+    vertices_ijk += np.array([sl.start for sl in box]) - 1.0
+    vertices_mm = vertices_ijk @ affine_mm[:3, :3].T + affine_mm[:3, 3]
     if np.linalg.det(affine_mm[:3, :3]) < 0:  # a mirroring affine turns the winding inside out
         faces = faces[:, ::-1]
     surface = repair_surface(vertices_mm * 1e-3, faces, "MRI skin surface")
