@@ -234,7 +234,7 @@ def synthesize_breast_mri(params: BreastMRIParams | None = None, seed: int = 0) 
     _draw_lesion(labels, params, rng, (x, y, z))
 
     image = _t1_image(params, labels, (xx, yy, zz), rng)
-    landmarks = {"cyst": np.array(params.cyst_center_m), "lesion": _centroid(labels, "lesion", origin, h),
+    landmarks = {"cyst": _centroid(labels, "cyst", origin, h), "lesion": _centroid(labels, "lesion", origin, h),
                  "nipple": skin_point_m(params, 1.0, 0.0)}
     for n, azimuth in enumerate((0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi), 1):
         landmarks[f"fiducial_{n}"] = skin_point_m(params, 0.35, azimuth)

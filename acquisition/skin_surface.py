@@ -5,10 +5,11 @@
 2. Clean the body mask: optionally drop everything above a crop plane (``crop_z_m``, e.g. just below
    the bed plane, so only the hanging breast remains and the surface is capped there), keep the largest
    connected component, close small gaps morphologically and fill enclosed holes (dark cysts, vessels).
-3. Tessellate with marching cubes (scikit-image) the smoothed image at the threshold, but only in a
-   band of a few voxels around the cleaned mask's boundary (inside it the field is +1, outside -1), so
-   the skin is placed with sub-voxel accuracy and no inner structure makes a surface. The volume is
-   padded with air, so the surface is closed at the crop plane and at the field of view.
+3. Tessellate with marching cubes (scikit-image) the lightly smoothed image at the half-maximum of the
+   air/skin step, but only in a band of a few voxels around the cleaned mask's boundary (inside it the
+   field is +1, outside -1), so the skin is placed with sub-voxel accuracy and no inner structure makes
+   a surface. The volume is padded with air, so the surface is closed at the crop plane and at the
+   field of view's border.
 4. Map the vertices through the volume's affine to metres, repair into a watertight outward mesh
    (:mod:`acquisition.mesh_repair`) and decimate (open3d quadric decimation) to at most ``max_faces``.
 """
@@ -42,7 +43,7 @@ class SkinSurfaceParams:
 
 @dataclass(frozen=True, eq=False)
 class SkinSurface:
-    """The skin mesh (metres, the volume's world frame), the intensity threshold and the repairs done."""
+    """The skin mesh (metres, the volume's world frame), the Otsu air/tissue threshold and the repairs done."""
 
     vertices_m: np.ndarray
     faces: np.ndarray

@@ -47,7 +47,7 @@ class TissueParams:
     """Which tissue model the run plans on and images, and its parameters."""
 
     kind: str = param("paper_phantom", choices=KINDS, doc="paper_phantom | breast_mri | mesh | mri")
-    path: str = param("", doc="the user's mesh or MRI file for kind mesh or mri")
+    path: str = param("", doc="the user's mesh or MRI file for kind mesh or mri (relative: to the working directory)")
     units: str = param("mm", choices=("mm", "m"), doc="length unit of a user mesh's coordinates")
     voxel_size_m: float = param(0.001, lo=0.0002, hi=0.01, doc="label voxel size of a voxelised user surface, m")
     phantom: PaperPhantomParams = section(PaperPhantomParams)

@@ -109,7 +109,7 @@ def test_nifti_files_open_with_the_geometry_in_millimetres(tmp_path):
     ijk = np.array([5, 7, 9, 1.0])
     np.testing.assert_allclose(image.affine @ ijk, [*((mri.origin_m + 0.002 * ijk[:3]) * 1e3), 1])
     landmarks = json.loads(files.landmarks.read_text())
-    np.testing.assert_allclose(landmarks["cyst"], np.array(params.cyst_center_m) * 1e3)
+    np.testing.assert_allclose(landmarks["cyst"], np.array(params.cyst_center_m) * 1e3, atol=0.5)  # centroid
     table = files.color_table.read_text()
     for name in REQUIRED:
         assert f"{LABEL[name]} {name} " in table
