@@ -149,6 +149,7 @@ def plan_path(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams,
                 continue
             even = cast(uv_even)
             missed.append(uv_even[~even.hit])
+            _check_entering(even, R[:, 2], params)
             for sub in _hit_runs(even.hit):
                 if len(sub) < 2:
                     continue
@@ -288,6 +289,17 @@ def _oriented_poses(points_m: np.ndarray, normal_in: np.ndarray) -> np.ndarray:
     poses = np.tile(np.eye(4), (len(points_m), 1, 1))
     poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2], poses[:, :3, 3] = x, y, z, points_m
     return poses
+
+
+def _check_entering(hits: RayHits, ray_direction: np.ndarray, params: PlanParams) -> None:
+    """Refuse hits on back faces: the ray must enter the tissue there (normal into tissue along the ray)."""
+    back = hits.hit & (hits.normal_in @ ray_direction <= 0)
+    if back.any():
+        p = hits.points_m[np.argmax(back)] * 1e3
+        raise PlanError(f"{int(back.sum())} {params.path} path rays along {tuple(params.ray_direction)} meet the "
+                        f"surface from inside (first at phantom ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm): its "
+                        f"triangles face inwards or the rays start inside it; load the mesh through "
+                        f"acquisition.surface_io.load_surface (which orients it outwards) or reverse ray_direction")
 
 
 def _miss_message(missed_uv: np.ndarray, n_rays: int, R: np.ndarray, origin_height: float,

@@ -210,3 +210,17 @@ def test_assumed_pose_carries_exactly_the_calibration_error():
     assert np.allclose(T[:3, 3], (0.5, 0.1, 0.8)) and np.allclose(T[:3, 0], (0, 1, 0))
     with pytest.raises(ConfigError, match="both"):
         build(PlacementParams, {"assumed_translation_m": [0.5, 0, 0.8]}, "x.toml", "placement")
+
+
+def test_inward_facing_surface_is_refused(wavy_surface):
+    vertices, faces = wavy_surface
+    with pytest.raises(PlanError, match="from inside"):
+        plan_path(vertices, faces[:, ::-1], PlanParams(path="line"))
+    with pytest.raises(PlanError, match="from inside"):      # rays travelling down meet the underside's back
+        plan_path(vertices, faces, PlanParams(path="line", ray_direction=(0.0, 0.0, -1.0)))
+
+
+def test_planning_is_deterministic(wavy_surface):
+    vertices, faces = wavy_surface
+    a, b = (plan_path(vertices, faces, PlanParams(path="spiral")) for _ in range(2))
+    assert np.array_equal(a.phantom_T_probe, b.phantom_T_probe) and np.array_equal(a.s, b.s)
