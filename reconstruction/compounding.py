@@ -30,32 +30,36 @@ MODES = {"mean": MEAN, "maximum": MAXIMUM, "latest": LATEST}
 
 
 @numba.njit(cache=True, inline="always")
-def _deposit(value, weight, index, v, w, mode):
+def _deposit(acc, index, v, w, mode):
+    # acc holds (value, weight) pairs side by side: one cache line serves both
+    j = 2 * index
     if mode == MEAN:
-        value[index] += w * v
+        acc[j] += w * v
     elif mode == MAXIMUM:
-        if weight[index] == 0.0 or v > value[index]:
-            value[index] = v
+        if acc[j + 1] == 0.0 or v > acc[j]:
+            acc[j] = v
     else:
-        value[index] = v
-    weight[index] += w
+        acc[j] = v
+    acc[j + 1] += w
 
 
 @numba.njit(cache=True, nogil=True)
-def _paste(images, pixel_weights, use_weights, voxel_T_pixel, frame_ok, mask, interpolation, mode,
-           value, weight):
+def _paste(images, pixel_weights, use_weights, voxel_T_pixel, frame_ok, mask, interpolation, mode, acc):
     n, h, w = images.shape
-    nz, ny, nx = value.shape
-    vflat = value.reshape(-1)
-    wflat = weight.reshape(-1)
+    nz, ny, nx, _ = acc.shape
+    flat = acc.reshape(-1)
     for f in range(n):
         if not frame_ok[f]:
             continue
         m = voxel_T_pixel[f]
+        # local copies: the compiler cannot hoist loads from m past the stores into acc (both float64)
+        xc, yc, zc = m[0, 0], m[1, 0], m[2, 0]
+        xr, yr, zr = m[0, 1], m[1, 1], m[2, 1]
+        xt, yt, zt = m[0, 3], m[1, 3], m[2, 3]
         for r in range(h):
-            ox = m[0, 3] + m[0, 1] * r
-            oy = m[1, 3] + m[1, 1] * r
-            oz = m[2, 3] + m[2, 1] * r
+            ox = xt + xr * r
+            oy = yt + yr * r
+            oz = zt + zr * r
             for c in range(w):
                 if mask[r, c] == 0:
                     continue
@@ -63,16 +67,16 @@ def _paste(images, pixel_weights, use_weights, voxel_T_pixel, frame_ok, mask, in
                 if not pw > 0.0:
                     continue
                 v = float(images[f, r, c])
-                px = ox + m[0, 0] * c
-                py = oy + m[1, 0] * c
-                pz = oz + m[2, 0] * c
+                px = ox + xc * c
+                py = oy + yc * c
+                pz = oz + zc * c
                 if interpolation == NEAREST:
                     ix = int(math.floor(px + 0.5))
                     iy = int(math.floor(py + 0.5))
                     iz = int(math.floor(pz + 0.5))
                     if ix < 0 or iy < 0 or iz < 0 or ix >= nx or iy >= ny or iz >= nz:
                         continue
-                    _deposit(vflat, wflat, (iz * ny + iy) * nx + ix, v, pw, mode)
+                    _deposit(flat, (iz * ny + iy) * nx + ix, v, pw, mode)
                 else:
                     fx0 = math.floor(px)
                     fy0 = math.floor(py)
@@ -89,14 +93,13 @@ def _paste(images, pixel_weights, use_weights, voxel_T_pixel, frame_ok, mask, in
                         cw = ((tx if dx else 1.0 - tx) * (ty if dy else 1.0 - ty) * (tz if dz else 1.0 - tz))
                         if cw <= 0.0 or (mode != MEAN and cw < 0.125):
                             continue
-                        _deposit(vflat, wflat, (iz * ny + iy) * nx + ix, v, pw * cw, mode)
+                        _deposit(flat, (iz * ny + iy) * nx + ix, v, pw * cw, mode)
 
 
 def paste_frames(images: np.ndarray, voxel_T_pixel: np.ndarray, frame_ok: np.ndarray, mask: np.ndarray,
                  shape: tuple[int, int, int], interpolation: str = "nearest", mode: str = "mean",
-                 pixel_weights: np.ndarray | None = None,
-                 accumulators: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Compound frames into accumulators.
+                 pixel_weights: np.ndarray | None = None, accumulator: np.ndarray | None = None) -> np.ndarray:
+    """Compound frames into an accumulator.
 
     Parameters
     ----------
@@ -107,11 +110,11 @@ def paste_frames(images: np.ndarray, voxel_T_pixel: np.ndarray, frame_ok: np.nda
     shape : (Z, Y, X) voxels.
     interpolation : "nearest" or "linear"; mode : "mean", "maximum" or "latest".
     pixel_weights : (N, H, W) non-negative weights (confidence) or None for 1.
-    accumulators : (value, weight) float64 (Z, Y, X) arrays to continue accumulating into.
+    accumulator : a (Z, Y, X, 2) float64 accumulator to continue (e.g. frames arriving in batches).
 
     Returns
     -------
-    (value, weight): float64 (Z, Y, X); value is the weighted sum for MEAN, the value otherwise.
+    (Z, Y, X, 2) float64: [..., 0] the weighted sum for MEAN (the value otherwise), [..., 1] the weight.
     """
     if interpolation not in INTERPOLATIONS or mode not in MODES:
         raise ValueError(f"interpolation must be one of {tuple(INTERPOLATIONS)} and mode one of {tuple(MODES)}, "
@@ -122,26 +125,24 @@ def paste_frames(images: np.ndarray, voxel_T_pixel: np.ndarray, frame_ok: np.nda
                          f"{np.shape(frame_ok)} must agree in N")
     if tuple(mask.shape) != images.shape[1:]:
         raise ValueError(f"mask shape {mask.shape} differs from the frame shape {images.shape[1:]}")
-    if accumulators is None:
-        value, weight = np.zeros(shape), np.zeros(shape)
-    else:
-        value, weight = accumulators
+    acc = np.zeros(tuple(shape) + (2,)) if accumulator is None else accumulator
     use = pixel_weights is not None
     if use and np.shape(pixel_weights) != images.shape:
         raise ValueError(f"pixel_weights shape {np.shape(pixel_weights)} differs from images {images.shape}")
     pw = np.ascontiguousarray(pixel_weights, dtype=np.float32) if use else np.ones((1, 1, 1), np.float32)
     _paste(np.ascontiguousarray(images), pw, use, np.ascontiguousarray(voxel_T_pixel, dtype=np.float64),
-           np.ascontiguousarray(frame_ok, dtype=np.bool_), np.ascontiguousarray(mask), INTERPOLATIONS[interpolation],
-           MODES[mode], value, weight)
-    return value, weight
+           np.ascontiguousarray(frame_ok, dtype=np.bool_), np.ascontiguousarray(mask, dtype=np.uint8),
+           INTERPOLATIONS[interpolation], MODES[mode], acc)
+    return acc
 
 
-def finish(value: np.ndarray, weight: np.ndarray, mode: str = "mean") -> np.ndarray:
-    """The compounded volume, float32 (Z, Y, X): the mean (or value) where weight > 0, else 0."""
+def finish(accumulator: np.ndarray, mode: str = "mean") -> tuple[np.ndarray, np.ndarray]:
+    """(data, weight), float32 (Z, Y, X): the mean (or value) where weight > 0, else 0; and the weight."""
+    value, weight = accumulator[..., 0], accumulator[..., 1]
     hit = weight > 0
     out = np.zeros(value.shape, np.float32)
     if mode == "mean":
         np.divide(value, weight, out=out, where=hit, casting="unsafe")
     else:
         out[hit] = value[hit]
-    return out
+    return out, weight.astype(np.float32)

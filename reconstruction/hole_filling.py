@@ -50,54 +50,78 @@ def window_kernel(element: HoleFillingElement) -> np.ndarray:
     return np.where(dist > 0, 1.0 / np.where(dist > 0, dist, 1), 0).astype(np.float32)
 
 
+@numba.njit(cache=True, inline="always")
+def _steps(pos, step, n, limit):
+    # how many steps of `step` (-1, 0, 1) stay inside [0, n) from `pos`, at most `limit`
+    if step > 0:
+        return min(limit, n - 1 - pos)
+    if step < 0:
+        return min(limit, pos)
+    return limit
+
+
 @numba.njit(cache=True, nogil=True)
 def _sticks(data, known, todo, length_limit, sticks_to_use, plus, out, done):
     nz, ny, nx = data.shape
+    d = data.reshape(-1)
+    k = known.reshape(-1)
     ns = STICKS.shape[0]
     values = np.zeros(ns)
     weights = np.zeros(ns)
+    offsets = np.empty(ns, np.int64)
+    norms = np.empty(ns)
+    for s in range(ns):
+        offsets[s] = (STICKS[s, 2] * ny + STICKS[s, 1]) * nx + STICKS[s, 0]
+        norms[s] = math.sqrt(STICKS[s, 0] ** 2 + STICKS[s, 1] ** 2 + STICKS[s, 2] ** 2)
     for z in range(nz):
         for y in range(ny):
             for x in range(nx):
                 if not todo[z, y, x]:
                     continue
+                p = (z * ny + y) * nx + x
+                shortest = np.inf  # shortest complete stick so far (steps * norm)
                 for s in range(ns):
                     sx, sy, sz = STICKS[s, 0], STICKS[s, 1], STICKS[s, 2]
+                    off = offsets[s]
                     weights[s] = 0.0
+                    # with one stick to use, a stick longer than the shortest so far cannot win: search
+                    # only up to the total length that could tie it (steps = fwd + rvs (+1 in PLUS's count))
+                    longest = length_limit - 1
+                    if sticks_to_use == 1 and shortest < np.inf:
+                        longest = min(longest, int(shortest / norms[s] + 1e-9) - (2 if plus else 1))
+                    reach = _steps(z, sz, nz, _steps(y, sy, ny, _steps(x, sx, nx, longest)))
                     fwd = 0
-                    fval = 0.0
-                    for j in range(1, length_limit):
-                        xt, yt, zt = x + j * sx, y + j * sy, z + j * sz
-                        if xt < 0 or yt < 0 or zt < 0 or xt >= nx or yt >= ny or zt >= nz:
-                            break
-                        if known[zt, yt, xt]:
+                    q = p
+                    for j in range(1, reach + 1):
+                        q += off
+                        if k[q]:
                             fwd = j
-                            fval = data[zt, yt, xt]
                             break
                     if fwd == 0:
                         continue
+                    fval = d[q]
+                    back = min(length_limit - 1, longest + 1) - fwd
+                    reach = _steps(z, -sz, nz, _steps(y, -sy, ny, _steps(x, -sx, nx, back)))
                     rvs = 0
-                    rval = 0.0
-                    for j in range(1, length_limit - fwd):
-                        xt, yt, zt = x - j * sx, y - j * sy, z - j * sz
-                        if xt < 0 or yt < 0 or zt < 0 or xt >= nx or yt >= ny or zt >= nz:
-                            break
-                        if known[zt, yt, xt]:
+                    q = p
+                    for j in range(1, reach + 1):
+                        q -= off
+                        if k[q]:
                             rvs = j
-                            rval = data[zt, yt, xt]
                             break
                     if rvs == 0:
                         continue
+                    rval = d[q]
                     if plus:
                         total = fwd + rvs + 1.0
                         wf = (rvs + 1) / total
-                        v = (1.0 - wf) * rval + wf * fval
-                        values[s] = math.floor(v)
+                        values[s] = math.floor((1.0 - wf) * rval + wf * fval)
                     else:
                         total = float(fwd + rvs)
                         wf = rvs / total
                         values[s] = (1.0 - wf) * rval + wf * fval
-                    weights[s] = 1.0 / (total * math.sqrt(sx * sx + sy * sy + sz * sz))
+                    weights[s] = 1.0 / (total * norms[s])
+                    shortest = min(shortest, total * norms[s])
                 used = 0
                 sum_v = 0.0
                 sum_w = 0.0
@@ -123,21 +147,43 @@ def _sticks(data, known, todo, length_limit, sticks_to_use, plus, out, done):
 @numba.njit(cache=True, nogil=True)
 def _nearest(data, known, todo, size, min_ratio, plus, out, done):
     nz, ny, nx = data.shape
+    d = data.reshape(-1)
+    k = known.reshape(-1)
     max_range = (size - 1) // 2
+    # flat offsets of the cube of each range, for voxels far enough from the border
+    cube = np.empty((max_range + 1, (2 * max_range + 1) ** 3), np.int64)
+    cube_n = np.zeros(max_range + 1, np.int64)
+    for rng in range(1, max_range + 1):
+        i = 0
+        for dz in range(-rng, rng + 1):
+            for dy in range(-rng, rng + 1):
+                for dx in range(-rng, rng + 1):
+                    cube[rng, i] = (dz * ny + dy) * nx + dx
+                    i += 1
+        cube_n[rng] = i
     for z in range(nz):
         for y in range(ny):
             for x in range(nx):
                 if not todo[z, y, x]:
                     continue
+                p = (z * ny + y) * nx + x
                 total = 0.0
                 count = 0
                 for rng in range(1, max_range + 1):
-                    for zz in range(max(z - rng, 0), min(z + rng, nz - 1) + 1):
-                        for yy in range(max(y - rng, 0), min(y + rng, ny - 1) + 1):
-                            for xx in range(max(x - rng, 0), min(x + rng, nx - 1) + 1):
-                                if known[zz, yy, xx]:
-                                    total += data[zz, yy, xx]
-                                    count += 1
+                    if rng <= x < nx - rng and rng <= y < ny - rng and rng <= z < nz - rng:
+                        for i in range(cube_n[rng]):
+                            q = p + cube[rng, i]
+                            if k[q]:
+                                total += d[q]
+                                count += 1
+                    else:
+                        for zz in range(max(z - rng, 0), min(z + rng, nz - 1) + 1):
+                            for yy in range(max(y - rng, 0), min(y + rng, ny - 1) + 1):
+                                for xx in range(max(x - rng, 0), min(x + rng, nx - 1) + 1):
+                                    q = (zz * ny + yy) * nx + xx
+                                    if k[q]:
+                                        total += d[q]
+                                        count += 1
                     if count > 0:
                         break
                 if count > 0 and count / (size * size * size) > min_ratio:
@@ -181,7 +227,7 @@ def fill_holes(data: np.ndarray, known: np.ndarray, elements: tuple[HoleFillingE
 
     Parameters
     ----------
-    data : (Z, Y, X) compounded values (hole values are ignored).
+    data : (Z, Y, X) compounded values (hole values are ignored), handled as float32 (sums in float64).
     known : (Z, Y, X) bool, voxels hit by compounding.
     elements : hole-filling elements, e.g. from a PLUS config or the ``[reconstruct]`` section.
     voxel_weight : (Z, Y, X) accumulated weights, needed by GAUSSIAN_ACCUMULATION.
@@ -189,14 +235,14 @@ def fill_holes(data: np.ndarray, known: np.ndarray, elements: tuple[HoleFillingE
 
     Returns
     -------
-    (filled, filled_mask): float64 (Z, Y, X) with holes that no element filled set to 0, and a bool
+    (filled, filled_mask): float32 (Z, Y, X) with holes that no element filled set to 0, and a bool
     mask of the voxels filled here.
     """
-    data = np.ascontiguousarray(data, dtype=np.float64)
+    data = np.ascontiguousarray(data, dtype=np.float32)
     known = np.ascontiguousarray(known, dtype=np.bool_)
     if data.shape != known.shape or data.ndim != 3:
         raise ValueError(f"data {data.shape} and known {known.shape} must be the same (Z, Y, X) shape")
-    out = np.where(known, data, 0.0)
+    out = np.where(known, data, np.float32(0))
     done = np.zeros(data.shape, np.bool_)
     for element in elements:
         todo = ~known & ~done
@@ -213,7 +259,7 @@ def fill_holes(data: np.ndarray, known: np.ndarray, elements: tuple[HoleFillingE
             use = kind == GAUSSIAN_ACCUMULATION
             if use and voxel_weight is None:
                 raise ValueError("GAUSSIAN_ACCUMULATION needs the accumulated voxel weights")
-            vw = np.ascontiguousarray(voxel_weight, np.float64) if use else np.zeros((1, 1, 1))
+            vw = np.ascontiguousarray(voxel_weight, np.float32) if use else np.zeros((1, 1, 1), np.float32)
             _windowed(data, known, todo, window_kernel(element), vw, use, element.min_ratio, plus_compatible,
                       out, done)
     return out, done

@@ -127,12 +127,11 @@ def reconstruct(frames: TrackedFrames, settings: Settings, max_memory_gb: float 
     if settings.arithmetic == "plus":
         volume_u8, acc = plus_compounding.paste_frames_plus(frames.images, voxel_T_pixel, ok, mask, grid.shape,
                                                             interpolation, mode)
-        data, weight = volume_u8.astype(np.float64), acc / float(plus_compounding.ACC_UNIT)
+        data, weight = volume_u8.astype(np.float32), acc / np.float32(plus_compounding.ACC_UNIT)
     else:
-        value, weight = compounding.paste_frames(frames.images, voxel_T_pixel, ok, mask > 0, grid.shape,
-                                                 interpolation, mode,
-                                                 pixel_weights=frames.confidence if weighted else None)
-        data = compounding.finish(value, weight, mode).astype(np.float64)
+        acc = compounding.paste_frames(frames.images, voxel_T_pixel, ok, mask, grid.shape, interpolation, mode,
+                                       pixel_weights=frames.confidence if weighted else None)
+        data, weight = compounding.finish(acc, mode)
     hit = weight > 0
     filled = np.zeros(grid.shape, bool)
     if settings.fill_holes and settings.hole_filling:
