@@ -118,3 +118,19 @@ def test_nifti_files_open_with_the_geometry_in_millimetres(tmp_path):
 def test_inclusion_outside_the_breast_is_refused():
     with pytest.raises(ConfigError, match="cyst_center_m"):
         build(BreastMRIParams, {"cyst_center_m": [0.0, 0.0, -0.2]})
+
+
+def test_rbus_breast_mri_writes_the_files(tmp_path, capsys):
+    import argparse
+
+    from pipeline.commands import breast_mri as command
+
+    config = tmp_path / "coarse.toml"
+    config.write_text("seed = 5\n[tissue.breast_mri]\nvoxel_size_m = 0.002\n")
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    assert command.run(parser.parse_args(["--out", str(tmp_path / "mri"), "--config", str(config)])) == 0
+    printed = capsys.readouterr().out.split()
+    assert printed[0].endswith("breast_mri.nii.gz") and len(printed) == 4
+    expected = synthesize_breast_mri(coarse(0.002), seed=5)
+    np.testing.assert_array_equal(np.asarray(nib.load(printed[1]).dataobj).transpose(2, 1, 0), expected.labels)
