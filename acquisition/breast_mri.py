@@ -39,6 +39,7 @@ T1_INTENSITY = {"air": 0.0, "skin": 520.0, "fat": 900.0, "fibroglandular": 430.0
 RANDOM_FIELD_SPACING_M = 0.003  # grid of the fibroglandular random field
 RANDOM_FIELD_SMOOTHING_M = 0.0045  # its correlation length
 PSF_SIGMA_M = 0.0004  # image blur (point-spread function), Gaussian sigma
+RIB_GAP_M = 0.002  # intercostal muscle between the pectoral muscle and the ribs
 
 
 @dataclass(frozen=True)
@@ -214,7 +215,7 @@ def synthesize_breast_mri(params: BreastMRIParams | None = None, seed: int = 0) 
     muscle_from = params.skin_thickness_m + params.chest_fat_m
     wall_from = muscle_from + params.pectoral_thickness_m
     labels[np.broadcast_to(zz >= muscle_from, shape)] = LABEL["muscle"]
-    rib_z = wall_from + params.rib_radius_m + 0.002
+    rib_z = wall_from + params.rib_radius_m + RIB_GAP_M
     rib_y = np.round(yy / params.rib_spacing_m) * params.rib_spacing_m
     ribs = (yy - rib_y) ** 2 + (zz - rib_z) ** 2 <= params.rib_radius_m ** 2
     labels[np.broadcast_to(ribs, shape)] = LABEL["bone"]

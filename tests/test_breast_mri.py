@@ -83,6 +83,17 @@ def test_reproducible_for_a_seed_and_different_for_another():
     assert not np.array_equal(a.labels == LABEL["fibroglandular"], c.labels == LABEL["fibroglandular"])
 
 
+def test_a_seed_gives_the_same_anatomy_at_another_voxel_size(mri):
+    fine = synthesize_breast_mri(coarse(0.001), seed=3)
+    points = np.stack(np.meshgrid(*_axes(mri), indexing="ij"), axis=-1).reshape(-1, 3)  # the coarse voxels
+    ijk = np.rint((points - fine.origin_m) / fine.spacing_m).astype(int)
+    inside = np.all((ijk >= 0) & (ijk < fine.labels.shape[::-1]), axis=1)
+    fine_labels = fine.labels[ijk[inside, 2], ijk[inside, 1], ijk[inside, 0]]
+    coarse_labels = mri.labels.transpose(2, 1, 0).reshape(-1)[inside]
+    glandular = (coarse_labels == LABEL["fibroglandular"]) | (fine_labels == LABEL["fibroglandular"])
+    assert np.mean(coarse_labels[glandular] == fine_labels[glandular]) > 0.8  # differences: partial volume
+
+
 def test_landmarks(mri):
     for name in ("cyst", "lesion"):
         assert LABEL[name] == _label_at(mri, mri.landmarks_m[name])
