@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from acquisition.confidence import confidence_map
 from acquisition.probe import ProbeParams
 from acquisition.speckle import scatterer_field
 from acquisition.tissue import LABEL, TissueModel
@@ -51,12 +52,6 @@ def fat_block() -> UltrasoundSimulator:
 @pytest.fixture(scope="module")
 def inclusion_block() -> UltrasoundSimulator:
     return UltrasoundSimulator(_block(0.0003, inclusions=True), PROBE, speckle_seed=7)
-
-
-@pytest.fixture(scope="module")
-def confidence_map():
-    # acquisition.confidence is written alongside this simulator; the guard goes once it has landed.
-    return pytest.importorskip("acquisition.confidence").confidence_map
 
 
 def probe_pose(face_z: float, x: float = 0.0, tilt_rad: float = 0.0) -> np.ndarray:
@@ -134,21 +129,21 @@ def test_scatterer_field_statistics():
     assert abs(np.vdot(field, other)) / len(points) < 0.03  # another seed: another field
 
 
-def test_full_contact_confidence_is_high_and_stable(fat_block, confidence_map):
+def test_full_contact_confidence_is_high_and_stable(fat_block):
     means = [confidence_map(image(fat_block, probe_pose(SKIN_Z + 0.0015, x=x), seed=i)).mean()
              for i, x in enumerate((-0.003, 0.0, 0.002, 0.004))]
     assert min(means) > 0.6, means
     assert np.ptp(means) < 0.03, means
 
 
-def test_lifted_probe_confidence_is_low(fat_block, confidence_map):
+def test_lifted_probe_confidence_is_low(fat_block):
     frame = fat_block.frame(BASE_T_PHANTOM, probe_pose(SKIN_Z - 0.005), np.random.default_rng(0))
     assert not frame.coupled.any()
     full = confidence_map(image(fat_block, probe_pose(SKIN_Z + 0.0015))).mean()
     assert confidence_map(frame.image).mean() < full - 0.3
 
 
-def test_confidence_falls_monotonically_with_the_aperture_in_air(fat_block, confidence_map):
+def test_confidence_falls_monotonically_with_the_aperture_in_air(fat_block):
     means = []
     for fraction in (0.0, 0.2, 0.4, 0.6, 0.8, 1.0):
         x = BLOCK_HALF_X - PROBE.aperture_m / 2 + fraction * PROBE.aperture_m
@@ -159,7 +154,7 @@ def test_confidence_falls_monotonically_with_the_aperture_in_air(fat_block, conf
 
 
 @pytest.mark.parametrize("tilt_deg", [6.0, -6.0])
-def test_tilted_probe_moves_the_confidence_barycentre_to_the_touching_side(fat_block, confidence_map, tilt_deg):
+def test_tilted_probe_moves_the_confidence_barycentre_to_the_touching_side(fat_block, tilt_deg):
     tilt = np.radians(tilt_deg)
     half = PROBE.aperture_m / 2
     # Rotating about +y lowers the +x end (away from the tissue above): the -x end touches for tilt > 0.
@@ -174,7 +169,7 @@ def test_tilted_probe_moves_the_confidence_barycentre_to_the_touching_side(fat_b
     assert abs(barycentre_column - (PROBE.columns - 1) / 2) > 1.5
 
 
-def test_bone_shadows_below_it_and_confidence_falls_there(inclusion_block, confidence_map):
+def test_bone_shadows_below_it_and_confidence_falls_there(inclusion_block):
     img = image(inclusion_block, probe_pose(SKIN_Z + 0.001)).astype(float)
     conf = confidence_map(img.astype(np.uint8))
     below = rows_between(0.030, 0.042)
