@@ -1,0 +1,78 @@
+"""Conformance with PLUS: the four reference volumes of IGSIO's VolumeReconstruction tests.
+
+Each case runs ``rbus reconstruct --input SpinePhantomFreehand.igs.mha --plus-config CONFIG --out vol.h5
+--export vol.mha`` in-process and compares the export with PLUS's reference volume: same extent, origin
+(the reference stores 6 significant digits) and spacing, and at least 99.9 % of the voxels within 2 grey
+levels (PLUS's own regression tolerance). Skipped when ../shared/plus-reference is absent.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.store.volume import read_volume
+from reconstruction.export import read_volume_image
+
+CASES = {
+    "NN_LATE": ("Config_VolumeReconstruction_SonixRP_TRUS_D70mm_NN_LATE.xml", "VolumeReconstructorTestNNLATEvolumeRef.mha"),
+    "LN_MAXI": ("Config_VolumeReconstruction_SpinePhantom_LN_MAXI.xml", "VolumeReconstructorTestLNMAXIvolumeRef.mha"),
+    "NN_MEAN": ("Config_VolumeReconstruction_SpinePhantom_NN_MEAN.xml", "VolumeReconstructorTestNNMEANvolumeRef.mha"),
+    "LN_MEAN": ("Config_VolumeReconstruction_SonixRP_TRUS_D70mm_LN_MEAN.xml", "VolumeReconstructorTestLNMEANvolumeRef.mha"),
+}
+ORIGIN_TOL_M = 1e-6   # 1 um: the reference's Offset has 6 significant digits
+
+
+def compare(ours_path, reference_path):
+    data, spacing, origin = read_volume_image(ours_path)
+    ref, ref_spacing, ref_origin = read_volume_image(reference_path)
+    assert data.shape == ref.shape
+    assert np.allclose(spacing, ref_spacing, rtol=0, atol=1e-12)
+    assert np.abs(origin - ref_origin).max() < ORIGIN_TOL_M
+    diff = np.abs(data.astype(int) - ref.astype(int))
+    return 100.0 * (diff <= 2).mean(), int(diff.max())
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_matches_plus_reference(plus_reference, tmp_path, case, capsys):
+    config, reference = CASES[case]
+    out, export = tmp_path / "vol.h5", tmp_path / "vol.mha"
+    code = main(["reconstruct", "--input", str(plus_reference / "SpinePhantomFreehand.igs.mha"), "--plus-config",
+                 str(plus_reference / config), "--out", str(out), "--export", str(export), "--no-recording"])
+    assert code == 0
+    within, worst = compare(export, plus_reference / reference)
+    volume = read_volume(out)
+    with capsys.disabled():
+        print(f"\nPLUS {case}: {within:.4f} % of voxels within 2 grey levels, max difference {worst} "
+              f"({volume.method}, {volume.parameters['arithmetic']} arithmetic)")
+    assert within >= 99.9
+    assert volume.parameters["frames_used"] == 21
+
+
+def test_imported_scan_reconstructs_like_the_sequence(plus_reference, tmp_path, capsys):
+    """import-plus -> scan.h5 -> reconstruct: the same volume up to the re-orthonormalised tracker poses."""
+    config, reference = CASES["NN_MEAN"]
+    scan = tmp_path / "scan.h5"
+    assert main(["import-plus", str(plus_reference / "SpinePhantomFreehand.igs.mha"), "--plus-config",
+                 str(plus_reference / config), "--out", str(scan)]) == 0
+    assert main(["reconstruct", "--input", str(scan), "--plus-config", str(plus_reference / config), "--out",
+                 str(tmp_path / "vol.h5"), "--export", str(tmp_path / "vol.mha"), "--no-recording"]) == 0
+    within, worst = compare(tmp_path / "vol.mha", plus_reference / reference)
+    with capsys.disabled():
+        print(f"\nPLUS NN_MEAN via import-plus/scan.h5: {within:.4f} % within 2, max difference {worst}")
+    assert within >= 99.9
+
+
+def test_float_arithmetic_differs_from_plus_only_where_plus_rounds(plus_reference, tmp_path, capsys):
+    """The rbus default arithmetic (float64, one division) on a config without holes: hit voxels agree with
+    PLUS's nearest-neighbour LATEST except where rounding to the 2**-14 grid moves a pixel to a neighbour."""
+    config, reference = CASES["NN_LATE"]
+    export = tmp_path / "vol.mha"
+    assert main(["reconstruct", "--input", str(plus_reference / "SpinePhantomFreehand.igs.mha"), "--plus-config",
+                 str(plus_reference / config), "--out", str(tmp_path / "vol.h5"), "--export", str(export),
+                 "--arithmetic", "float", "--export-type", "uint8", "--no-recording"]) == 0
+    within, worst = compare(export, plus_reference / reference)
+    with capsys.disabled():
+        print(f"\nfloat arithmetic vs PLUS NN_LATE: {within:.4f} % within 2, max difference {worst}")
+    assert within > 98.0
