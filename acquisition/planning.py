@@ -89,8 +89,9 @@ class PlannedPath:
         ``waypoint_spacing_m`` within a pass); continues across passes without counting transits.
     segment : (N,) int pass index (0 for line and spiral unless misses split the path).
     triangle : (N,) int surface triangle each waypoint lies on.
-    phantom_T_plane : (4, 4) the path plane: axes (u, v, ray direction), origin where the rays start
-        (plane coordinates (u, v, 0) are ray origins).
+    predefined_m : (M, 3) the predefined path before casting: its polyline vertices in the plane where
+        the rays start (phantom frame), the paper's Fig. 2 "projected trajectory".
+    predefined_pass : (M,) int pass index of each predefined vertex.
     rays_missed : number of sample rays that missed the surface (dropped).
     """
 
@@ -98,7 +99,8 @@ class PlannedPath:
     s: np.ndarray
     segment: np.ndarray
     triangle: np.ndarray
-    phantom_T_plane: np.ndarray
+    predefined_m: np.ndarray
+    predefined_pass: np.ndarray
     rays_missed: int
 
     def __len__(self) -> int:
@@ -126,15 +128,14 @@ def plan_path(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams,
     R = plane_frame(params.ray_direction)
     in_plane = raycaster.vertices_m @ R            # (u, v, height along the ray) of every vertex
     origin_height = in_plane[:, 2].min() - _ORIGIN_CLEARANCE_M
-    phantom_T_plane = np.eye(4)
-    phantom_T_plane[:3, :3] = R
-    phantom_T_plane[:3, 3] = R[:, 2] * origin_height
     passes = _planned_passes(in_plane[:, :2], params)
     dense_step = params.waypoint_spacing_m / _DENSE_FACTOR
 
+    def to_phantom(uv: np.ndarray) -> np.ndarray:
+        return uv @ R[:, :2].T + R[:, 2] * origin_height
+
     def cast(uv: np.ndarray) -> RayHits:
-        origins = uv @ R[:, :2].T + R[:, 2] * origin_height
-        return raycaster.cast(origins, R[:, 2])
+        return raycaster.cast(to_phantom(uv), R[:, 2])
 
     poses, s, segment, triangle = [], [], [], []
     missed: list[np.ndarray] = []
@@ -160,13 +161,15 @@ def plan_path(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams,
                 triangle.append(even.triangle[sub])
     missed_uv = np.concatenate(missed)
     if len(missed_uv) and not params.drop_misses:
-        raise PlanError(_miss_message(missed_uv, n_rays, R, origin_height, params))
+        raise PlanError(_miss_message(to_phantom(missed_uv), n_rays, params))
     if not poses:
         raise PlanError(f"no waypoints: the {params.path} path does not meet the surface in two consecutive "
                         f"points; check ray_direction {params.ray_direction} and the path's centre and size")
     return PlannedPath(phantom_T_probe=np.concatenate(poses), s=np.concatenate(s),
                        segment=np.concatenate(segment), triangle=np.concatenate(triangle),
-                       phantom_T_plane=phantom_T_plane, rays_missed=len(missed_uv))
+                       predefined_m=to_phantom(np.concatenate(passes)),
+                       predefined_pass=np.repeat(np.arange(len(passes)), [len(p) for p in passes]),
+                       rays_missed=len(missed_uv))
 
 
 def apply_variant(phantom_T_probe: np.ndarray, variant: int, ray_direction: np.ndarray) -> np.ndarray:
@@ -302,13 +305,11 @@ def _check_entering(hits: RayHits, ray_direction: np.ndarray, params: PlanParams
                         f"acquisition.surface_io.load_surface (which orients it outwards) or reverse ray_direction")
 
 
-def _miss_message(missed_uv: np.ndarray, n_rays: int, R: np.ndarray, origin_height: float,
-                  params: PlanParams) -> str:
-    where = missed_uv @ R[:, :2].T + R[:, 2] * origin_height
+def _miss_message(where: np.ndarray, n_rays: int, params: PlanParams) -> str:
     first = ", ".join("(" + ", ".join(f"{c:.1f}" for c in p) + ")" for p in where[:3] * 1e3)
     lo, hi = where.min(axis=0) * 1e3, where.max(axis=0) * 1e3
     box = " x ".join(f"[{a:.1f}, {b:.1f}]" for a, b in zip(lo, hi))
-    return (f"{len(missed_uv)} of {n_rays} {params.path} path rays along {tuple(params.ray_direction)} "
+    return (f"{len(where)} of {n_rays} {params.path} path rays along {tuple(params.ray_direction)} "
             f"missed the surface; ray origins (phantom mm) e.g. {first}, all within {box}; make the path "
             f"smaller or move it (plan.length_m / width_m / radius_m / centre_m), check the ray direction, "
             f"or set plan.drop_misses = true (--drop-misses) to drop them")

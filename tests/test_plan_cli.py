@@ -39,7 +39,8 @@ def test_plan_surface_spiral_end_to_end(tmp_path, dome_stl, capsys):
     assert (plan.phantom_T_probe[:, 2, 2] > 0).all()      # z into the tissue: upwards into the dome
     printed = subprocess.run([rerun_cli(), "rrd", "print", str(tmp_path / "x" / "run.rrd")],
                              capture_output=True, text=True, check=True).stdout
-    for entity in ("/world/plan/surface", "/world/plan/path", "/world/plan/frames", "/world/plan/probe"):
+    for entity in ("/world/plan/surface", "/world/plan/path", "/world/plan/frames", "/world/plan/probe",
+                   "/world/plan/predefined", "/world/plan/rays"):
         assert entity in printed
     assert "waypoints" in capsys.readouterr().err
 

@@ -25,14 +25,15 @@ def plan():
                 s=planned.s, segment=planned.segment, surface_vertices_m=sphere.vertices,
                 surface_faces=sphere.faces, base_T_phantom=base_T_phantom, path_kind="spiral",
                 path_params=to_dict(params), variant=1, variant_name="as planned",
-                surface_name="sphere", rays_missed=0, true_base_T_phantom=se3.make(translation=[0.55, 0, 0.8]))
+                surface_name="sphere", rays_missed=0, predefined_m=planned.predefined_m,
+                predefined_pass=planned.predefined_pass, true_base_T_phantom=se3.make(translation=[0.55, 0, 0.8]))
 
 
 def test_round_trip(tmp_path, plan):
     path = write_plan(tmp_path / "plan.h5", plan)
     back = read_plan(path, with_ground_truth=True)
     for name in ("base_T_probe", "phantom_T_probe", "s", "segment", "surface_vertices_m", "surface_faces",
-                 "base_T_phantom", "true_base_T_phantom"):
+                 "base_T_phantom", "true_base_T_phantom", "predefined_m", "predefined_pass"):
         assert np.array_equal(getattr(back, name), getattr(plan, name)), name
     assert back.path_params == plan.path_params and back.path_params["radius_m"] == 0.03
     assert (back.path_kind, back.variant, back.variant_name, back.surface_name) == ("spiral", 1, "as planned",
@@ -49,6 +50,12 @@ def test_ground_truth_only_on_request(tmp_path, plan):
     no_truth = dataclasses.replace(plan, true_base_T_phantom=None)
     with h5py.File(write_plan(tmp_path / "real.h5", no_truth)) as f:
         assert "ground_truth" not in f
+
+
+def test_optional_predefined_path(tmp_path, plan):
+    bare = dataclasses.replace(plan, predefined_m=None, predefined_pass=None)
+    back = read_plan(write_plan(tmp_path / "plan.h5", bare))
+    assert back.predefined_m is None and back.predefined_pass is None
 
 
 def test_newer_and_wrong_schema_refused(tmp_path, plan):

@@ -119,6 +119,10 @@ def test_raster_passes_are_boustrophedon_segments(wavy_surface):
         assert np.allclose(p[i, 1], -0.035 + 0.01 * k, atol=1e-12)
         heading = np.sign(p[i[-1], 0] - p[i[0], 0])
         assert heading == (1 if k % 2 == 0 else -1)
+        # The predefined pass lies in the ray-origin plane below the surface; the waypoints lie above it.
+        pre = planned.predefined_m[planned.predefined_pass == k]
+        assert np.allclose(pre[:, 2], vertices[:, 2].min() - 0.01) and np.allclose(pre[:, 1], p[i[0], 1])
+        assert pre[:, 0].min() - 1e-12 <= p[i, 0].min() and p[i, 0].max() <= pre[:, 0].max() + 1e-12
     assert np.all(np.diff(planned.s) >= 0)
 
 

@@ -42,7 +42,8 @@ def make_plan(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams, bas
                 segment=planned.segment, surface_vertices_m=np.asarray(vertices_m, float),
                 surface_faces=np.asarray(faces, np.int64), base_T_phantom=base_T_phantom,
                 path_kind=params.path, path_params=to_dict(params), variant=params.variant,
-                variant_name=VARIANTS[params.variant], surface_name=surface_name,
+                variant_name=VARIANTS[params.variant], predefined_m=planned.predefined_m,
+                predefined_pass=planned.predefined_pass, surface_name=surface_name,
                 rays_missed=planned.rays_missed, true_base_T_phantom=true_base_T_phantom)
 
 
@@ -72,14 +73,17 @@ def run(config: RunConfig, out_dir: str | Path, *, surface: tuple[np.ndarray, np
 
 
 def log_plan(rec: rr.RecordingStream, plan: Plan) -> None:
-    """Log the surface at its assumed pose, the path (one line strip per pass), every waypoint's frame as
-    axes (x red, y green, z blue) and the reference probe frame per waypoint on the ``waypoint`` timeline."""
+    """Log the surface at its assumed pose, the path (one line strip per pass), the predefined path and the
+    rays cast from it, every waypoint's frame as axes (x red, y green, z blue) and the reference probe
+    frame per waypoint on the ``waypoint`` timeline."""
     vertices = se3.apply(plan.base_T_phantom, plan.surface_vertices_m)
     rec.log("world/plan/surface", rr.Mesh3D(vertex_positions=vertices, triangle_indices=plan.surface_faces,
                                             albedo_factor=[230, 190, 160, 160]), static=True)
     positions = plan.base_T_probe[:, :3, 3]
     strips = [positions[plan.segment == k] for k in np.unique(plan.segment)]
     rec.log("world/plan/path", rr.LineStrips3D(strips, colors=[40, 200, 80], radii=0.0005), static=True)
+    if plan.predefined_m is not None:
+        _log_predefined(rec, plan, positions)
     axes = plan.base_T_probe[:, :3, :3].transpose(0, 2, 1).reshape(-1, 3) * AXIS_LENGTH_M
     colors = np.tile([[230, 40, 40], [40, 200, 40], [40, 80, 230]], (len(plan), 1))
     rec.log("world/plan/frames", rr.Arrows3D(origins=np.repeat(positions, 3, axis=0), vectors=axes,
@@ -89,3 +93,16 @@ def log_plan(rec: rr.RecordingStream, plan: Plan) -> None:
     rec.log("world/plan/probe", rr.TransformAxes3D(axis_length=2 * AXIS_LENGTH_M), static=True)
     rec.send_columns("world/plan/probe", indexes=[rr.TimeColumn("waypoint", sequence=np.arange(len(plan)))],
                      columns=rr.Transform3D.columns(translation=positions, mat3x3=plan.base_T_probe[:, :3, :3]))
+
+
+def _log_predefined(rec: rr.RecordingStream, plan: Plan, positions: np.ndarray) -> None:
+    """The predefined path in the plane the rays start from, and the ray to each waypoint (paper Fig. 2)."""
+    predefined = se3.apply(plan.base_T_phantom, plan.predefined_m)
+    rec.log("world/plan/predefined", rr.LineStrips3D(
+        [predefined[plan.predefined_pass == k] for k in np.unique(plan.predefined_pass)],
+        colors=[150, 150, 150], radii=0.0004), static=True)
+    ray = plan.base_T_phantom[:3, :3] @ np.asarray(plan.path_params["ray_direction"], float)
+    ray /= np.linalg.norm(ray)
+    origins = positions - np.outer((positions - predefined[0]) @ ray, ray)
+    rec.log("world/plan/rays", rr.LineStrips3D(np.stack([origins, positions], axis=1), colors=[120, 160, 230],
+                                               radii=0.0001), static=True)

@@ -8,6 +8,8 @@ Layout::
     /waypoints/s                (N,) float64 m     arc length along the surface path
     /waypoints/segment          (N,) int64         pass index (raster passes; runs split by dropped misses)
     /surface/vertices_m (V, 3), /surface/faces (F, 3)   the surface planned on, phantom frame, metres
+    /path/predefined_m (M, 3), /path/predefined_pass (M,)  optional: the predefined path before casting,
+                                                   in the plane the rays start from (phantom frame, m)
     /base_T_phantom             (4, 4)             the phantom pose as assumed (measured) when planning
     /ground_truth/base_T_phantom (4, 4)            the true pose, in simulation only
     @path_kind, @path_params (JSON), @variant, @variant_name, @surface_name, @rays_missed
@@ -43,6 +45,8 @@ class Plan:
     variant_name: str
     surface_name: str = ""
     rays_missed: int = 0
+    predefined_m: np.ndarray | None = None
+    predefined_pass: np.ndarray | None = None
     true_base_T_phantom: np.ndarray | None = None
 
     def __len__(self) -> int:
@@ -60,6 +64,9 @@ def write_plan(path: str | Path, plan: Plan) -> Path:
         g["segment"] = np.asarray(plan.segment, np.int64)
         f["surface/vertices_m"] = np.asarray(plan.surface_vertices_m, float)
         f["surface/faces"] = np.asarray(plan.surface_faces, np.int64)
+        if plan.predefined_m is not None:
+            f["path/predefined_m"] = np.asarray(plan.predefined_m, float)
+            f["path/predefined_pass"] = np.asarray(plan.predefined_pass, np.int64)
         f["base_T_phantom"] = np.asarray(plan.base_T_phantom, float)
         if plan.true_base_T_phantom is not None:
             f["ground_truth/base_T_phantom"] = np.asarray(plan.true_base_T_phantom, float)
@@ -90,6 +97,8 @@ def read_plan(path: str | Path, with_ground_truth: bool = False) -> Plan:
             surface_vertices_m=store.dataset(f, "surface/vertices_m", (3,)),
             surface_faces=store.dataset(f, "surface/faces", (3,)),
             base_T_phantom=store.transforms(f, "base_T_phantom"),
+            predefined_m=store.dataset(f, "path/predefined_m", (3,)) if "path/predefined_m" in f else None,
+            predefined_pass=store.dataset(f, "path/predefined_pass") if "path/predefined_m" in f else None,
             path_kind=store.text_attr(f, "path_kind"),
             path_params=params,
             variant=int(f.attrs.get("variant", 1)),
@@ -117,6 +126,10 @@ def _check(plan: Plan) -> None:
     if np.shape(plan.segment) != (n,) or n == 0:
         raise ValueError(f"plan needs N > 0 waypoints with one segment index each (s {n}, "
                          f"segment {np.shape(plan.segment)})")
+    if plan.predefined_m is not None and (np.shape(plan.predefined_m)[1:] != (3,) or
+                                          np.shape(plan.predefined_pass) != np.shape(plan.predefined_m)[:1]):
+        raise ValueError(f"plan predefined path must be (M, 3) points with M pass indices, got "
+                         f"{np.shape(plan.predefined_m)} and {np.shape(plan.predefined_pass)}")
     if np.any(np.diff(plan.s) < 0) or np.any(np.diff(plan.segment) < 0):
         raise ValueError("plan arc length s and segment must not decrease along the waypoints")
     mapped = plan.base_T_phantom @ plan.phantom_T_probe
