@@ -75,9 +75,11 @@ class PaperPhantomParams:
                 raise ValueError(f"the {name} (radius {radius} m, {self.inclusion_depth_m} m deep) would cut "
                                  f"the block's surface; choose inclusion_depth_m in ({radius}, {thinnest - radius}) m")
         lowest_graphite_gap = self.inclusion_depth_m - self.width_m / 6 * math.tan(self.max_tilt_rad)
-        if not self.graphite_radius_m < lowest_graphite_gap or self.inclusion_depth_m + self.graphite_radius_m >= self.thickness_m:
+        reaches_top = self.inclusion_depth_m + self.graphite_radius_m >= self.thickness_m
+        if not self.graphite_radius_m < lowest_graphite_gap or reaches_top:
             raise ValueError("the graphite cylinder would cut the block's surface; increase inclusion_depth_m "
                              "or thickness_m, or reduce graphite_radius_m or max_tilt_rad")
+
 
 def max_offset_m(params: PaperPhantomParams) -> float:
     """Largest |depth - thickness_m| over the surface (m): the sections do not overlap."""

@@ -25,7 +25,8 @@ from pipeline.bench import median_seconds, note
 CROP_Z_M = -0.002  # the hanging breast, capped 2 mm below the bed plane
 
 
-def binary_mask_surface(image: np.ndarray, affine_mm: np.ndarray, smoothing_voxels: float) -> tuple[np.ndarray, np.ndarray]:
+def binary_mask_surface(image: np.ndarray, affine_mm: np.ndarray,
+                        smoothing_voxels: float) -> tuple[np.ndarray, np.ndarray]:
     """The obvious alternative: marching cubes of the Otsu mask's largest component, vertices in metres."""
     smoothed = ndimage.gaussian_filter(image, smoothing_voxels)
     below = voxel_z_mm(affine_mm, image.shape) <= CROP_Z_M * 1e3
@@ -37,7 +38,8 @@ def binary_mask_surface(image: np.ndarray, affine_mm: np.ndarray, smoothing_voxe
 
 def _distances_voxels(points: np.ndarray, mesh: trimesh.Trimesh, voxel_m: float) -> np.ndarray:
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
     return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy() / voxel_m
 
 
