@@ -25,7 +25,8 @@ class PlacementParams:
     translation_m: tuple[float, float, float] = param((0.55, 0.0, 0.80), lo=-5.0, hi=5.0,
                                                       doc="true base_T_phantom translation, m")
     rotation_rpy_deg: tuple[float, float, float] = param((0.0, 0.0, 0.0), lo=-360.0, hi=360.0,
-                                                         doc="true base_T_phantom roll, pitch, yaw (fixed axes x, y, z), deg")
+                                                         doc="true base_T_phantom roll, pitch, yaw "
+                                                             "(fixed axes x, y, z), deg")
     calibration_error_mm: float = param(1.0, lo=0.0, hi=100.0, doc="translation error of the measured pose, mm")
     calibration_error_deg: float = param(0.5, lo=0.0, hi=45.0, doc="rotation error of the measured pose, deg")
     assumed_translation_m: tuple[float, float, float] | None = param(

@@ -3,9 +3,10 @@
 The surface is a sphere of radius 50 mm with smooth radial bumps (a UV sphere, 99,840 triangles); rays
 travel +z from a grid below it, as the planner casts them. The project's :class:`SurfaceRaycaster`
 (Embree via open3d + float64 refinement, one thread) is timed against the obvious alternative, trimesh's
-pure-NumPy ``ray_triangle.RayMeshIntersector`` (no Embree), on the same rays in the same process; trimesh
-with Embree (embreex, which also re-solves its hit points in float64) is reported too. Agreement: the hit masks, and the largest distance
-between the project's (and embreex's) hit points and the float64 baseline's.
+pure-NumPy ``ray_triangle.RayMeshIntersector`` (no Embree), on the same rays in the same process;
+trimesh with Embree (embreex, which also re-solves its hit points in float64) is reported too.
+Agreement: the hit masks, and the largest distance between the project's (and embreex's) hit points and
+the float64 baseline's.
 """
 
 from __future__ import annotations
