@@ -10,11 +10,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from acquisition.contact import ContactParams
 from acquisition.faults import FaultParams
 from acquisition.placement import PlacementParams
 from acquisition.planning import PlanParams
 from acquisition.reachability import ReachabilityParams
+from acquisition.saip import SaipParams
 from acquisition.scan_loop import ScanParams
+from acquisition.scene import SceneParams
 from acquisition.servo import ServoParams
 from acquisition.tissue_models import TissueParams
 from acquisition.trajectory import TrajectoryParams
@@ -44,6 +47,9 @@ class RunConfig:
     reachability: ReachabilityParams = section(ReachabilityParams)
     experiment: ExperimentParams = section(ExperimentParams)
     register: RegisterParams = section(RegisterParams)
+    saip: SaipParams = section(SaipParams)
+    contact: ContactParams = section(ContactParams)
+    scene: SceneParams = section(SceneParams)
     reconstruct: ReconstructParams = section(ReconstructParams)
 
 

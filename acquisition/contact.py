@@ -1,0 +1,204 @@
+"""Compliant contact between the probe face and the tissue surface, and the flange force/torque sensor.
+
+Sample points on the probe face (one row across the elevation under each scan line, from
+:meth:`acquisition.probe.ProbeParams.face_points_m`) are tested against the tissue skin mesh. Each point's
+penetration ``delta_i`` is its depth below the surface, from the nearest surface point and its outward
+normal (open3d ``RaycastingScene.compute_closest_points``, Embree). The nearest points are re-queried when
+a face point has moved more than ``requery_distance_m`` relative to the tissue since the last query; in
+between, the penetration is measured against the tangent plane at the cached nearest point (exact on flat
+facets, error ~ d^2 / (2 r) on a surface of curvature radius r, i.e. < 0.01 mm at the defaults).
+
+Force (per point, on the probe):
+
+- normal: flat-punch indentation (Sneddon): a rigid flat punch of contact radius ``a`` pressed ``delta``
+  into an elastic half-space of modulus E and Poisson ratio nu carries ``F = 2 a E/(1 - nu^2) delta``. The
+  contact area is the face area times the (smoothly counted) fraction of points in contact, ``a`` the
+  radius of the circle of that area, and the punch stiffness is shared evenly by the contacting points.
+- Hunt-Crossley damping: ``f_i = k_i delta_i (1 + 3/2 alpha d(delta_i)/dt)``, never pulling.
+- Coulomb friction (gel-lubricated skin), regularised below ``friction_velocity_m_per_s``.
+
+The wrench acts on the probe body in MuJoCo (``mj_applyFT``); :func:`flange_wrench` reports it as the
+force/torque sensor at the flange would. :func:`scanline_indentation` reduces the per-point penetration to
+one indentation per scan line for the ultrasound simulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import open3d as o3d
+
+from acquisition.probe import ProbeParams
+from pipeline.params import param
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    """Tissue elasticity and contact model. Defaults: a PVC-plastisol phantom / soft breast tissue."""
+
+    elastic_modulus_pa: float = param(20e3, lo=100.0, hi=1e7,
+                                      doc="Young's modulus of the tissue, Pa (breast fat 5-30 kPa, PVCP 10-60 kPa)")
+    poisson_ratio: float = param(0.45, lo=0.0, hi=0.499, doc="Poisson ratio (soft tissue ~0.45-0.49)")
+    hunt_crossley_alpha_s_per_m: float = param(0.5, lo=0.0, hi=10.0,
+                                               doc="Hunt-Crossley damping alpha, s/m")
+    friction_coefficient: float = param(0.1, lo=0.0, hi=2.0, doc="Coulomb friction on gel-covered skin")
+    friction_velocity_m_per_s: float = param(1e-3, lo=1e-6, hi=0.1,
+                                             doc="sliding speed below which friction is ramped to zero, m/s")
+    elevation_points: int = param(3, lo=1, hi=16, doc="face sample points across the elevation per scan line")
+    requery_distance_m: float = param(1e-3, lo=1e-5, hi=0.01,
+                                      doc="relative motion that triggers a new nearest-point query, m")
+    contact_ramp_m: float = param(2e-4, lo=1e-6, hi=0.005,
+                                  doc="penetration over which a point counts fully into the contact area, m")
+
+    @property
+    def effective_modulus_pa(self) -> float:
+        """E* = E / (1 - nu^2), Pa."""
+        return self.elastic_modulus_pa / (1.0 - self.poisson_ratio ** 2)
+
+
+@dataclass(frozen=True)
+class ContactState:
+    """Contact at one instant.
+
+    penetration_m : (columns, elevation_points) depth of each face point below the skin, m (0 outside).
+    force_phantom_n : (3,) total force on the probe, phantom frame, N.
+    torque_phantom_nm : (3,) total moment on the probe about the probe origin, phantom frame, N m.
+    """
+
+    penetration_m: np.ndarray
+    force_phantom_n: np.ndarray
+    torque_phantom_nm: np.ndarray
+
+    @property
+    def normal_force_n(self) -> float:
+        """Magnitude of the total contact force, N."""
+        return float(np.linalg.norm(self.force_phantom_n))
+
+
+def flat_punch_force(indentation_m: float, contact_area_m2: float, params: ContactParams) -> float:
+    """Sneddon's flat-punch force (N) for a uniform indentation of a face of the given area (quasi-static)."""
+    radius = np.sqrt(contact_area_m2 / np.pi)
+    return 2.0 * radius * params.effective_modulus_pa * indentation_m
+
+
+def scanline_indentation(state: ContactState) -> np.ndarray:
+    """Indentation of the tissue under each scan line (m), the mean over the elevation points, (columns,)."""
+    return state.penetration_m.mean(axis=1)
+
+
+def flange_wrench(base_T_flange: np.ndarray, base_T_phantom: np.ndarray, base_T_probe: np.ndarray,
+                  state: ContactState) -> np.ndarray:
+    """The force/torque sensor at the flange: the contact load on the probe as (f, m) in flange
+    coordinates, moment about the flange origin (N, N m), shape (6,)."""
+    R = base_T_phantom[:3, :3]
+    force = R @ state.force_phantom_n
+    torque = R @ state.torque_phantom_nm + np.cross(base_T_probe[:3, 3] - base_T_flange[:3, 3], force)
+    Rf = base_T_flange[:3, :3].T
+    return np.concatenate([Rf @ force, Rf @ torque])
+
+
+@numba.njit(cache=True, fastmath=True)
+def _contact_kernel(points, R, t, v, w, nearest, normal, point_area, e_star, alpha, mu, v_slip, ramp):
+    """Face points (N, 3) in the probe frame mapped to the phantom frame, their penetration (N,) and the
+    wrench (force, moment about t) (6,) for a probe at (R, t) moving with (v, w) relative to the tissue."""
+    n = points.shape[0]
+    x = np.empty((n, 3))
+    for i in range(n):
+        for a in range(3):
+            x[i, a] = R[a, 0] * points[i, 0] + R[a, 1] * points[i, 1] + R[a, 2] * points[i, 2] + t[a]
+    depth = np.zeros(n)
+    count = 0.0
+    for i in range(n):
+        d = -((x[i, 0] - nearest[i, 0]) * normal[i, 0] + (x[i, 1] - nearest[i, 1]) * normal[i, 1]
+              + (x[i, 2] - nearest[i, 2]) * normal[i, 2])
+        if d > 0.0:
+            depth[i] = d
+            count += min(d / ramp, 1.0)
+    out = np.zeros(6)
+    if count == 0.0:
+        return x, depth, out
+    radius = np.sqrt(count * point_area / np.pi)
+    k = 2.0 * e_star * radius / count
+    for i in range(n):
+        if depth[i] == 0.0:
+            continue
+        nx, ny, nz = normal[i, 0], normal[i, 1], normal[i, 2]
+        rx, ry, rz = x[i, 0] - t[0], x[i, 1] - t[1], x[i, 2] - t[2]
+        ux = v[0] + w[1] * rz - w[2] * ry          # velocity of the face point relative to the tissue
+        uy = v[1] + w[2] * rx - w[0] * rz
+        uz = v[2] + w[0] * ry - w[1] * rx
+        un = ux * nx + uy * ny + uz * nz
+        fn = k * depth[i] * (1.0 - 1.5 * alpha * un)
+        if fn <= 0.0:
+            continue
+        tx, ty, tz = ux - un * nx, uy - un * ny, uz - un * nz
+        g = mu * fn / np.sqrt(tx * tx + ty * ty + tz * tz + v_slip * v_slip)
+        fx, fy, fz = fn * nx - g * tx, fn * ny - g * ty, fn * nz - g * tz
+        out[0] += fx
+        out[1] += fy
+        out[2] += fz
+        out[3] += ry * fz - rz * fy
+        out[4] += rz * fx - rx * fz
+        out[5] += rx * fy - ry * fx
+    return x, depth, out
+
+
+class TissueContact:
+    """Contact model of one probe against one tissue surface (phantom frame, metres).
+
+    Parameters
+    ----------
+    vertices_m, faces : the skin mesh (V, 3) / (F, 3), watertight and outward-oriented.
+    probe : probe face geometry.
+    params : elasticity and contact parameters.
+    """
+
+    def __init__(self, vertices_m: np.ndarray, faces: np.ndarray, probe: ProbeParams = ProbeParams(),
+                 params: ContactParams = ContactParams()):
+        vertices_m = np.asarray(vertices_m, np.float32)
+        faces = np.asarray(faces)
+        if vertices_m.ndim != 2 or vertices_m.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3 \
+                or len(faces) == 0:
+            raise ValueError(f"tissue surface must be vertices (V, 3) and triangles (F, 3), got "
+                             f"{vertices_m.shape} and {faces.shape}")
+        self.params = params
+        self.probe = probe
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor(vertices_m), o3d.core.Tensor(faces.astype(np.uint32)))
+        self.face_points_shape = probe.face_points_m(params.elevation_points).shape[:2]
+        self.face_points_m = probe.face_points_m(params.elevation_points).reshape(-1, 3)
+        self.point_area_m2 = probe.aperture_m * probe.elevation_m / len(self.face_points_m)
+        self._queried_at = np.full_like(self.face_points_m, np.inf)
+        self._nearest = np.zeros_like(self.face_points_m)
+        self._normal = np.zeros_like(self.face_points_m)
+        self.queries = 0
+
+    def _refresh(self, points_phantom: np.ndarray) -> bool:
+        """Query the nearest surface points again if a face point moved too far; True if it did."""
+        moved = np.abs(points_phantom - self._queried_at).max()
+        if moved <= self.params.requery_distance_m:
+            return False
+        result = self._scene.compute_closest_points(o3d.core.Tensor(points_phantom.astype(np.float32)))
+        self._nearest = result["points"].numpy().astype(float)
+        self._normal = result["primitive_normals"].numpy().astype(float)
+        self._queried_at = points_phantom
+        self.queries += 1
+        return True
+
+    def evaluate(self, phantom_T_probe: np.ndarray, velocity_phantom: np.ndarray = np.zeros(6)) -> ContactState:
+        """Contact at probe pose ``phantom_T_probe`` (4, 4) moving with ``velocity_phantom`` = (v, w) of the
+        probe origin relative to the tissue, phantom coordinates (m/s, rad/s)."""
+        T = np.ascontiguousarray(phantom_T_probe, dtype=float)
+        velocity_phantom = np.asarray(velocity_phantom, float)
+        p = self.params
+        for _ in range(2):  # a second pass only if the first moved the face too far from the cached points
+            points, depth, wrench = _contact_kernel(
+                self.face_points_m, T[:3, :3], T[:3, 3], velocity_phantom[:3], velocity_phantom[3:],
+                self._nearest, self._normal, self.point_area_m2, p.effective_modulus_pa,
+                p.hunt_crossley_alpha_s_per_m, p.friction_coefficient, p.friction_velocity_m_per_s,
+                p.contact_ramp_m)
+            if not self._refresh(points):
+                break
+        return ContactState(depth.reshape(self.face_points_shape), wrench[:3], wrench[3:])

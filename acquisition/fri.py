@@ -1,0 +1,119 @@
+"""An interface shaped like KUKA's Fast Research Interface (FRI), and its MuJoCo implementation.
+
+A :class:`Robot` is read and commanded once per fixed period: :meth:`Robot.read` gives the measured joint
+positions, the measured joint torques and the robot's external-torque estimate; :meth:`Robot.command`
+sends joint torques, which are held for one period (FRI torque mode). The controller sees nothing else,
+so the same controller would run on the real robot behind an FRI client.
+
+:class:`MujocoRobot` runs the physics of :class:`acquisition.scene.Scene` underneath at its own time step
+(1 kHz by default, a whole number of steps per period) and, if given a tissue contact model, applies the
+probe-tissue wrench to the probe body every physics step. Its external-torque estimate is the exact
+joint-space image of that wrench; its simulated force/torque sensor at the flange reports the wrench.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import mujoco
+import numpy as np
+
+from acquisition.contact import ContactState, TissueContact, flange_wrench
+from acquisition.scene import Scene
+
+
+@dataclass(frozen=True)
+class JointMeasurement:
+    """One FRI measurement: time (s), q (7,) rad, tau_measured (7,) N m, tau_ext (7,) N m."""
+
+    time_s: float
+    q: np.ndarray
+    tau_measured: np.ndarray
+    tau_ext: np.ndarray
+
+
+class Robot(Protocol):
+    """The FRI-like robot: read, then command, once per ``period_s``."""
+
+    period_s: float
+
+    def read(self) -> JointMeasurement:
+        """The latest measurement."""
+        ...
+
+    def command(self, tau: np.ndarray) -> None:
+        """Hold joint torques ``tau`` (7,) N m for one period (returns when the period is over)."""
+        ...
+
+
+class PeriodError(ValueError):
+    """The control period is not a whole number of physics steps."""
+
+
+class MujocoRobot:
+    """The simulated LBR Med 7 behind the FRI-like interface.
+
+    Parameters
+    ----------
+    scene : the MuJoCo scene (robot, bed, tissue).
+    period_s : control period, a whole multiple of the scene's physics step.
+    contact : probe-tissue contact model, or None for free space.
+    """
+
+    def __init__(self, scene: Scene, period_s: float, contact: TissueContact | None = None):
+        dt = scene.model.opt.timestep
+        steps = round(period_s / dt)
+        if steps < 1 or abs(steps * dt - period_s) > 1e-9:
+            raise PeriodError(f"control period {period_s} s is not a whole multiple of the physics step "
+                              f"{dt} s; choose e.g. {max(steps, 1) * dt:g} s")
+        self.scene = scene
+        self.period_s = period_s
+        self.steps_per_period = steps
+        self.contact_model = contact
+        self.contact: ContactState | None = None   # ground truth: the contact at the last physics step
+        self._tau_ext = np.zeros(scene.model.nv)
+        self._velocity = np.zeros(6)
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time, s."""
+        return float(self.scene.data.time)
+
+    def read(self) -> JointMeasurement:
+        d = self.scene.data
+        return JointMeasurement(time_s=float(d.time), q=d.qpos.copy(), tau_measured=d.actuator_force.copy(),
+                                tau_ext=self._tau_ext.copy())
+
+    def command(self, tau: np.ndarray) -> None:
+        m, d = self.scene.model, self.scene.data
+        d.ctrl[:] = tau
+        for _ in range(self.steps_per_period):
+            if self.contact_model is not None:
+                self._apply_contact()
+            mujoco.mj_step(m, d)
+
+    def _apply_contact(self) -> None:
+        m, d, scene = self.scene.model, self.scene.data, self.scene
+        base_T_phantom = scene.base_T_phantom
+        base_T_probe = scene.body_pose(scene.probe_body)
+        R = base_T_phantom[:3, :3].T
+        phantom_T_probe = np.eye(4)
+        phantom_T_probe[:3, :3] = R @ base_T_probe[:3, :3]
+        phantom_T_probe[:3, 3] = R @ (base_T_probe[:3, 3] - base_T_phantom[:3, 3])
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, scene.probe_body, self._velocity, 0)
+        velocity = np.concatenate([R @ self._velocity[3:], R @ self._velocity[:3]])   # (v, w) phantom
+        self.contact = state = self.contact_model.evaluate(phantom_T_probe, velocity)
+        d.qfrc_applied[:] = 0.0
+        mujoco.mj_applyFT(m, d, base_T_phantom[:3, :3] @ state.force_phantom_n,
+                          base_T_phantom[:3, :3] @ state.torque_phantom_nm, base_T_probe[:3, 3],
+                          scene.probe_body, d.qfrc_applied)
+        self._tau_ext = d.qfrc_applied.copy()
+
+    def flange_force_torque(self) -> np.ndarray:
+        """The flange force/torque sensor: contact (f, m) on the probe in flange coordinates, (6,)."""
+        if self.contact is None:
+            return np.zeros(6)
+        s = self.scene
+        return flange_wrench(s.body_pose(s.flange_body), s.base_T_phantom, s.body_pose(s.probe_body),
+                             self.contact)

@@ -1,0 +1,203 @@
+"""The safety-aware, intrinsically passive (SAIP) impedance controller (Raiola et al., RA-L 2018; the
+paper's section II.E, eqs. 4-14).
+
+Per control period the controller takes the measured joint positions and the desired probe pose and
+returns joint torques. It owns no simulation state, so the same object would drive the real robot
+through FRI:
+
+1. Joint velocity from the difference of consecutive measured positions (FRI measures positions only).
+2. Impedance (eq. 5): a geometric spatial spring between the probe frame and the desired pose
+   (:mod:`acquisition.spatial_spring`) mapped by the probe Jacobian, joint damping ``-B dq``, and
+   compensation of Coriolis/centrifugal torques (and gravity, if ``compensate_gravity``; on the real
+   robot the KUKA controller does that). Friction is not modelled (F^ = 0). A joint-limit spring acts
+   only within ``joint_limit_margin_rad`` of a position limit.
+3. Energy limit (eqs. 6-8): ``E_tot = T + V``; above ``max_energy_j`` the spring stiffness is scaled by
+   ``lambda = (Emax - T) / V`` clamped to [0, 1].
+4. Power limit (eqs. 9-11): the motion power ``P_m = (J^T W - B dq)^T dq``; above ``max_power_w`` the
+   damping is scaled by ``beta = (dq^T J^T W - Pmax) / (dq^T B dq)`` so that ``P_m = Pmax``.
+5. Passivity (eqs. 12-14): one energy tank per joint, ``H_n = s_n^2 / 2``. The torque ``tau_c,n``
+   (everything above except gravity compensation) reaches joint n through the transmission
+   ``u_n = -tau_c,n / s_n`` (``tau_o,n = -u_n s_n = tau_c,n``) while ``H_n > epsilon``, and through
+   ``u_n = -tau_c,n s_n / gamma^2`` with ``gamma = sqrt(2 epsilon)`` below it, i.e.
+   ``tau_o,n = tau_c,n H_n / epsilon``: a small control action remains. The tank is charged or drained by
+   exactly the energy its torque exchanged with the joint, ``-tau_o,n (q_n(k) - q_n(k-1))`` (the work of a
+   torque held for one period), capped at ``tank_max_energy_j``. Because that exchange is only known after
+   the period, each torque is also limited so that the drain predicted from the current velocity is at
+   most half the tank, which keeps the tanks from going negative in discrete time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from acquisition.robot_model import RobotModel
+from acquisition.spatial_spring import SpatialSpring
+from pipeline.params import param
+
+
+@dataclass(frozen=True)
+class SaipParams:
+    """SAIP gains and limits. The reasoning behind the defaults:
+
+    - Stiffness 1000 N/m, 50 N m/rad: a 10 N scanning force needs the reference 10 mm inside the skin,
+      well resolved by the servo loop; slow (10 mm/s) free-space tracking stays below 1 mm / 0.5 deg.
+    - Energy budget: with the energy limit active the spring force is at most sqrt(2 Kt Emax); a
+      permissible transient contact force of 20 N on the breast gives Emax = 20^2 / (2 * 1000) = 0.2 J,
+      the spring energy of a 20 N press (a scan needs 5-10 N, i.e. 0.0125-0.05 J).
+    - Power: 1 W is 10 N at 0.1 m/s, ten times a 10 N press sliding at 10 mm/s.
+    - Damping B: light (the joint damping also drags slow motions: tracking lag ~ B dq / K), enough to
+      settle a step within about a second, and B dt / I << 1 for the distal joints at the 5 ms period.
+    - Tanks: 1 J each (four times Emax), topped at 2 J; epsilon 0.02 J, below which the torque of that
+      joint is scaled down smoothly.
+    """
+
+    control_period_s: float = param(0.005, lo=0.001, hi=0.01, doc="FRI period, s (paper: 200 Hz)")
+    translational_stiffness_n_per_m: tuple[float, float, float] = param(
+        (1000.0, 1000.0, 1000.0), lo=0.0, hi=5000.0, doc="Kt along probe x, y, z, N/m")
+    rotational_stiffness_nm_per_rad: tuple[float, float, float] = param(
+        (50.0, 50.0, 50.0), lo=0.0, hi=300.0, doc="Ko about probe x, y, z, N m/rad")
+    coupling_stiffness_n: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0), lo=-100.0, hi=100.0, doc="Kc (diagonal) coupling co-stiffness, N")
+    joint_damping_nms_per_rad: tuple[float, ...] = param(
+        (3.0, 3.0, 2.0, 2.0, 1.0, 0.5, 0.3), lo=0.0, hi=100.0, doc="B per joint A1..A7, N m s/rad")
+    energy_limit: bool = param(True, doc="scale the stiffness so that T + V <= Emax (eq. 7)")
+    max_energy_j: float = param(0.2, lo=0.001, hi=50.0, doc="Emax, J")
+    power_limit: bool = param(True, doc="scale the damping so that the motion power <= Pmax (eq. 10)")
+    max_power_w: float = param(1.0, lo=0.001, hi=100.0, doc="Pmax, W")
+    tanks: bool = param(True, doc="route the torque through per-joint energy tanks (eqs. 12-14)")
+    tank_initial_energy_j: float = param(1.0, lo=0.0, hi=100.0, doc="initial energy of each tank, J")
+    tank_max_energy_j: float = param(2.0, lo=0.001, hi=100.0, doc="tank energy cap, J")
+    tank_threshold_j: float = param(0.02, lo=1e-6, hi=10.0, doc="epsilon: nearly empty tank, J")
+    compensate_gravity: bool = param(True, doc="add g(q) (simulation); false on a KUKA in FRI torque mode")
+    joint_limit_margin_rad: float = param(0.17, lo=0.0, hi=0.5,
+                                          doc="distance from a position limit where the limit spring starts, rad")
+    joint_limit_stiffness_nm_per_rad: float = param(100.0, lo=0.0, hi=2000.0, doc="limit spring, N m/rad")
+
+    def validate(self) -> None:
+        if len(self.joint_damping_nms_per_rad) != 7:
+            raise ValueError(f"joint_damping_nms_per_rad needs 7 values (A1..A7), got "
+                             f"{len(self.joint_damping_nms_per_rad)}")
+        if self.tank_initial_energy_j > self.tank_max_energy_j:
+            raise ValueError(f"tank_initial_energy_j = {self.tank_initial_energy_j} exceeds "
+                             f"tank_max_energy_j = {self.tank_max_energy_j}; raise the cap or lower the start")
+
+    def spring(self) -> SpatialSpring:
+        """The spatial spring of these gains."""
+        return SpatialSpring.diagonal(self.rotational_stiffness_nm_per_rad, self.translational_stiffness_n_per_m,
+                                      self.coupling_stiffness_n)
+
+
+@dataclass(frozen=True)
+class SaipState:
+    """What the controller computed in one period (logged at control rate).
+
+    kinetic_energy_j T, spring_energy_j lambda V, total_energy_j E_tot = T + lambda V,
+    motion_power_w P_m, controller_power_w P_c = P_m + g^T dq (eq. 9), energy_scale lambda, damping_scale
+    beta, tank_energy_j (7,), torque_nm commanded (7,), velocity (7,) estimated dq,
+    base_T_probe (4, 4) and the spring wrench (6,) in the probe frame.
+    """
+
+    time_s: float
+    kinetic_energy_j: float
+    spring_energy_j: float
+    total_energy_j: float
+    motion_power_w: float
+    controller_power_w: float
+    energy_scale: float
+    damping_scale: float
+    tank_energy_j: np.ndarray
+    torque_nm: np.ndarray
+    velocity: np.ndarray
+    base_T_probe: np.ndarray
+    spring_wrench: np.ndarray
+
+
+class SaipController:
+    """SAIP torque controller for the LBR Med 7 (see the module docstring).
+
+    Call :meth:`reset` with the first measured configuration, then :meth:`step` once per period.
+    """
+
+    def __init__(self, model: RobotModel, params: SaipParams = SaipParams()):
+        self.model = model
+        self.params = params
+        self.spring = params.spring()
+        self.damping = np.asarray(params.joint_damping_nms_per_rad, float)
+        self._limit_lo = model.q_min + params.joint_limit_margin_rad
+        self._limit_hi = model.q_max - params.joint_limit_margin_rad
+        self.state: SaipState | None = None
+        self.tank_energy = np.full(7, params.tank_initial_energy_j)
+        self.energy_delivered = np.zeros(7)   # cumulative tank outflow to the joints, J
+        self.energy_received = np.zeros(7)    # cumulative inflow (before the cap), J
+        self._q_prev: np.ndarray | None = None
+        self._tau_tank = np.zeros(7)
+
+    def reset(self, q: np.ndarray) -> None:
+        """Start from rest at measured configuration q (7,), tanks at their initial energy."""
+        self._q_prev = self.model.check_configuration(q).copy()
+        self._tau_tank = np.zeros(7)
+        self.tank_energy = np.full(7, self.params.tank_initial_energy_j)
+        self.energy_delivered = np.zeros(7)
+        self.energy_received = np.zeros(7)
+
+    def _limit_spring(self, q: np.ndarray) -> np.ndarray:
+        p = self.params
+        excess = np.minimum(q - self._limit_lo, 0.0) + np.maximum(q - self._limit_hi, 0.0)
+        return -p.joint_limit_stiffness_nm_per_rad * excess
+
+    def step(self, q: np.ndarray, base_T_desired: np.ndarray, time_s: float = 0.0) -> np.ndarray:
+        """Joint torques (7,) N m to hold for the next period, from measured q (7,) rad and the desired
+        probe pose (4, 4)."""
+        if self._q_prev is None:
+            raise RuntimeError("SaipController.step before reset(q): call reset with the first measurement")
+        p = self.params
+        dt = p.control_period_s
+        q = np.asarray(q, float)
+        dq_step = q - self._q_prev
+        dq = dq_step / dt
+        # Tank bookkeeping for the torque held during the last period.
+        exchanged = self._tau_tank * dq_step
+        self.energy_delivered += np.maximum(exchanged, 0.0)
+        self.energy_received += np.maximum(-exchanged, 0.0)
+        self.tank_energy = np.minimum(self.tank_energy - exchanged, p.tank_max_energy_j)
+        self._q_prev = q.copy()
+
+        dyn = self.model.dynamics(q, dq)
+        Rd = base_T_desired[:3, :3].T
+        c = dyn.base_T_probe
+        V, W = self.spring.potential_and_wrench(Rd @ c[:3, :3], Rd @ (c[:3, 3] - base_T_desired[:3, 3]))
+        T = dyn.kinetic_energy
+        lam = 1.0
+        if p.energy_limit and T + V > p.max_energy_j and V > 0.0:
+            lam = min(max((p.max_energy_j - T) / V, 0.0), 1.0)
+        tau_spring = dyn.jacobian.T @ (lam * W)
+        damping_power = float(dq @ (self.damping * dq))
+        spring_power = float(tau_spring @ dq)
+        beta = 1.0
+        if p.power_limit and spring_power - damping_power > p.max_power_w and damping_power > 0.0:
+            beta = (spring_power - p.max_power_w) / damping_power
+        motion_power = spring_power - beta * damping_power
+        tau_c = tau_spring - beta * self.damping * dq + dyn.coriolis + self._limit_spring(q)
+        tau_tank = self._through_tanks(tau_c, dq, dt) if p.tanks else tau_c
+        gravity = dyn.gravity if p.compensate_gravity else np.zeros(7)
+        tau = np.minimum(np.maximum(tau_tank + gravity, -self.model.tau_max), self.model.tau_max)
+        self._tau_tank = tau - gravity
+        self.state = SaipState(
+            time_s=time_s, kinetic_energy_j=T, spring_energy_j=lam * V, total_energy_j=T + lam * V,
+            motion_power_w=motion_power, controller_power_w=motion_power + float(dyn.gravity @ dq),
+            energy_scale=lam, damping_scale=beta, tank_energy_j=self.tank_energy.copy(), torque_nm=tau,
+            velocity=dq, base_T_probe=dyn.base_T_probe, spring_wrench=lam * W)
+        return tau
+
+    def _through_tanks(self, tau_c: np.ndarray, dq: np.ndarray, dt: float) -> np.ndarray:
+        """tau_o = -u s (eqs. 13-14) and the discrete-time drain guard."""
+        H = np.maximum(self.tank_energy, 0.0)
+        eps = self.params.tank_threshold_j
+        tau_o = np.where(H > eps, tau_c, tau_c * H / eps)
+        drain = tau_o * dq * dt
+        too_much = drain > 0.5 * H
+        if too_much.any():
+            tau_o = np.where(too_much, tau_o * 0.5 * H / np.where(too_much, drain, 1.0), tau_o)
+        return tau_o
