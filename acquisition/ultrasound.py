@@ -3,7 +3,9 @@
 Per scan line (one per image column, along the probe's z axis from its face point):
 
 1. Coupling: the line is coupled when its face point is inside the tissue or within ``gel_gap_m`` of the
-   skin (the gap is filled with gel). An uncoupled element shows only its in-air reverberation.
+   skin (the gap is filled with gel), and the labels hold tissue within ``gel_gap_m`` of that skin point
+   (a contact model's surface and the voxels may disagree slightly, not more). An uncoupled element
+   shows only its in-air reverberation.
 2. Compression: the tissue column under a pressed-in face point is shortened by the indentation, the
    strain shared over the layers by their Young's moduli (:mod:`acquisition.compression`).
 3. Sampling: the material column is sampled in the phantom frame (nearest-voxel labels) and mapped to
@@ -37,7 +39,7 @@ import numpy as np
 from acquisition.compression import strain_profile
 from acquisition.probe import ProbeParams
 from acquisition.speckle import occupancy, scatterer
-from acquisition.tissue import LABEL, TissueModel
+from acquisition.tissue import LABEL, TISSUE_NAMES, TissueModel
 from acquisition.tissue_properties import TissueProperties, default_tissue_properties, label_table
 from pipeline import se3
 from pipeline.params import param
@@ -141,19 +143,19 @@ def _indentation(labels, origin, inv_spacing, step_m, points, direction, max_ind
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _add_echo(re, im, n, c, amplitude, z, two_k0):
-    if 0 <= n < re.shape[0]:
-        re[n, c] += amplitude * math.cos(two_k0 * z)
-        im[n, c] -= amplitude * math.sin(two_k0 * z)
+def _add_echo(rf, n, c, amplitude, z, two_k0):
+    if 0 <= n < rf.shape[0]:
+        rf[n, c, 0] += amplitude * math.cos(two_k0 * z)
+        rf[n, c, 1] -= amplitude * math.sin(two_k0 * z)
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _lens_reverberation(re, im, c, r_front, r_back, spacing_m, dz, two_k0):
+def _lens_reverberation(rf, c, r_front, r_back, spacing_m, dz, two_k0):
     amplitude = r_front
     z = spacing_m
-    depth = re.shape[0] * dz
+    depth = rf.shape[0] * dz
     while z < depth and amplitude > 1e-7:
-        _add_echo(re, im, int(z / dz), c, amplitude, z, two_k0)
+        _add_echo(rf, int(z / dz), c, amplitude, z, two_k0)
         amplitude *= r_front * r_back
         z += spacing_m
 
@@ -161,17 +163,17 @@ def _lens_reverberation(re, im, c, r_front, r_back, spacing_m, dz, two_k0):
 @numba.njit(cache=True, error_model="numpy")
 def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_step, amplitude, occupancy_,
                   compliance, points, direction, indentation, gel_gap_m, dz, du, n_material, support_depth_m,
-                  max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back, re, im, coupled,
+                  max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back, rf, coupled,
                   lab_u, comp_u, strain, zd):
-    """Complex reflectivity (re, im: (N, C)) of every scan line, before the point-spread function."""
-    n_display = re.shape[0]
+    """Complex reflectivity (rf: (N, C, 2) real and imaginary parts) of every scan line, before the PSF."""
+    n_display = rf.shape[0]
     for c in range(points.shape[0]):
         ind = indentation[c]
         p = points[c]
+        r_air = abs(impedance[AIR] - lens_z) / (impedance[AIR] + lens_z)
         if not ind >= -gel_gap_m:  # also NaN and -inf: no skin within a gel gap
             coupled[c] = False
-            r_air = abs(impedance[AIR] - lens_z) / (impedance[AIR] + lens_z)
-            _lens_reverberation(re, im, c, r_air, lens_back, lens_spacing_m, dz, two_k0)
+            _lens_reverberation(rf, c, r_air, lens_back, lens_spacing_m, dz, two_k0)
             continue
         coupled[c] = True
         gap = max(-ind, 0.0)
@@ -202,6 +204,11 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
                     n_support = k
             lab_u[k] = lab
             comp_u[k] = compliance[lab]
+        if first_tissue < 0 or first_tissue * du > gel_gap_m:
+            # The contact model presses the face in, but the labels hold air under it: no coupling.
+            coupled[c] = False
+            _lens_reverberation(rf, c, r_air, lens_back, lens_spacing_m, dz, two_k0)
+            continue
         n_support = min(n_support, int(support_depth_m / du) + 1, n_u)
         strain_profile(comp_u[:n_u], n_support, du, delta, max_strain, strain[:n_u])
         # Display depth (what the scanner assumes from the echo time) of each material sample's top.
@@ -210,7 +217,7 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
             zd[k + 1] = zd[k] + (1.0 - strain[k]) * du * c0 / speed[lab_u[k]]
         front = GEL if gap > 0.0 else lab_u[0]
         r_front = abs(impedance[front] - lens_z) / (impedance[front] + lens_z)
-        _lens_reverberation(re, im, c, r_front, lens_back, lens_spacing_m, dz, two_k0)
+        _lens_reverberation(rf, c, r_front, lens_back, lens_spacing_m, dz, two_k0)
         prev = front
         gain = 1.0
         k = 0
@@ -228,15 +235,15 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
                 lab = lab_u[k]
             if lab != prev:
                 r = (impedance[lab] - impedance[prev]) / (impedance[lab] + impedance[prev])
-                _add_echo(re, im, n, c, gain * r, z, two_k0)
+                _add_echo(rf, n, c, gain * r, z, two_k0)
                 gain *= 1.0 - r * r
                 prev = lab
             if amplitude[lab] > 0.0:
                 t = t_skin + u
                 s_re, s_im = scatterer(p[0] + t * direction[0], p[1] + t * direction[1], p[2] + t * direction[2],
                                        inv_cell, seed, occupancy_[lab])
-                re[n, c] += gain * amplitude[lab] * s_re
-                im[n, c] += gain * amplitude[lab] * s_im
+                rf[n, c, 0] += gain * amplitude[lab] * s_re
+                rf[n, c, 1] += gain * amplitude[lab] * s_im
             gain *= attenuation_step[lab]
             if gain < 1e-7:
                 break  # -140 dB: below any display
@@ -252,6 +259,8 @@ class UltrasoundSimulator:
     params : the scanner model.
     speckle_seed : seed of the tissue-fixed scatterer field (the same seed: the same tissue speckle).
     properties : tissue properties by name (default: ``data/tissues.toml``).
+
+    One simulator makes one frame at a time (it reuses scratch buffers); use one per thread.
     """
 
     def __init__(self, tissue: TissueModel, probe: ProbeParams | None = None,
@@ -262,6 +271,12 @@ class UltrasoundSimulator:
         self.params = params or UltrasoundParams()
         p, f0 = self.params, self.probe.center_frequency_hz
         props = properties or default_tissue_properties()
+        missing = [name for name in TISSUE_NAMES if name not in props]
+        if missing:
+            raise UltrasoundError(f"tissue properties lack {', '.join(missing)}; load a complete table with "
+                                  f"acquisition.tissue_properties.load_tissue_properties")
+        if not 0 <= speckle_seed < 2**64:
+            raise UltrasoundError(f"speckle_seed {speckle_seed} must be an integer in [0, 2**64)")
         self.labels = np.ascontiguousarray(tissue.labels)
         self.origin = np.asarray(tissue.origin_m, np.float64)
         self.inv_spacing = 1.0 / np.asarray(tissue.spacing_m, np.float64)
@@ -272,7 +287,7 @@ class UltrasoundSimulator:
         c0 = p.assumed_speed_m_s
         self.speed = label_table(props, "speed_m_s")
         self.impedance = label_table(props, "impedance_mrayl")
-        alpha = np.array([props[name].attenuation_np_per_m(f0) for name in props])
+        alpha = np.array([props[name].attenuation_np_per_m(f0) for name in TISSUE_NAMES])
         # Round-trip amplitude factor per display sample: the physical path of one sample is dz c / c0.
         self.attenuation_step = np.exp(-2.0 * alpha * self.dz * self.speed / c0)
         self.amplitude = label_table(props, "scattering_strength") * 10.0 ** (p.backscatter_db / 20.0)
@@ -281,8 +296,9 @@ class UltrasoundSimulator:
         self.compliance = 1.0 / label_table(props, "youngs_modulus_pa")
         self.two_k0 = 2.0 * 2.0 * math.pi * f0 / c0
         self.lens_spacing_m = p.lens_thickness_m * c0 / p.lens_speed_m_s
-        max_indentation = p.support_depth_m
-        self.n_material = int((max(p.support_depth_m, 1.15 * self.probe.depth_m) + max_indentation) / self.dz) + 2
+        # Longest material column: the deeper of support and imaged depth (15 % for fast tissue), plus the
+        # largest indentation (capped at the support depth).
+        self.n_material = int((max(p.support_depth_m, 1.15 * self.probe.depth_m) + p.support_depth_m) / self.dz) + 2
         self.axial_re, self.axial_im = self._axial_pulse()
         self.lateral = self._lateral_beam()
         rows_z = self.probe.row_z_m()
@@ -343,7 +359,8 @@ class UltrasoundSimulator:
         base_T_probe : (4, 4) the probe pose in the base frame.
         rng : the Generator of this frame's electronic noise.
         indentation_m : (columns,) face depth below the undeformed skin per line, m (< 0: gap, -inf: no
-            skin); from the contact model. ``None``: :meth:`indentation` (geometry alone).
+            skin); from the contact model. ``None``: from geometry alone, as :meth:`indentation` with the
+            search ahead limited to about two gel gaps (farther skin is -inf: uncoupled either way).
         """
         points, direction = self._lines(base_T_phantom, base_T_probe)
         columns = self.probe.columns
@@ -359,26 +376,24 @@ class UltrasoundSimulator:
                                       f"got shape {indentation_m.shape}")
             indentation_m = np.minimum(indentation_m, self.params.support_depth_m)
         p = self.params
-        re = np.zeros((self.n_display, columns), np.float32)
-        im = np.zeros((self.n_display, columns), np.float32)
+        rf = np.zeros((self.n_display, columns, 2), np.float32)
         coupled = np.zeros(columns, np.bool_)
         _reflectivity(self.labels, self.origin, self.inv_spacing, self.speed, self.impedance,
                       self.attenuation_step, self.amplitude, self.occupancy, self.compliance, points, direction,
                       indentation_m, p.gel_gap_m, self.dz, self.dz, self.n_material, p.support_depth_m,
                       p.max_strain, 1.0 / p.scatterer_cell_m, self.speckle_seed, p.assumed_speed_m_s,
                       self.two_k0, p.lens_impedance_mrayl, self.lens_spacing_m, p.lens_back_reflection,
-                      re, im, coupled, *self._scratch)
-        image = self.display(self.envelope(re, im), rng)
+                      rf, coupled, *self._scratch)
+        image = self.display(self.envelope(rf), rng)
         return SimulatedFrame(image=image, coupled=coupled, indentation_m=indentation_m)
 
-    def envelope(self, re: np.ndarray, im: np.ndarray) -> np.ndarray:
-        """Envelope of the reflectivity through the PSF, resampled to (rows, columns) float32."""
+    def envelope(self, rf: np.ndarray) -> np.ndarray:
+        """Envelope of the reflectivity (N, C, 2) through the PSF, resampled to (rows, columns) float32."""
         border = cv2.BORDER_CONSTANT
-        rr = cv2.sepFilter2D(re, -1, self.lateral, self.axial_re, borderType=border)
-        ii = cv2.sepFilter2D(im, -1, self.lateral, self.axial_im, borderType=border)
-        ri = cv2.sepFilter2D(re, -1, self.lateral, self.axial_im, borderType=border)
-        ir = cv2.sepFilter2D(im, -1, self.lateral, self.axial_re, borderType=border)
-        magnitude = cv2.magnitude(rr - ii, ri + ir)
+        # One 2-channel pass per pulse component: (re, im) * h_re and (re, im) * h_im.
+        by_re = cv2.sepFilter2D(rf, -1, self.lateral, self.axial_re, borderType=border)
+        by_im = cv2.sepFilter2D(rf, -1, self.lateral, self.axial_im, borderType=border)
+        magnitude = cv2.magnitude(by_re[..., 0] - by_im[..., 1], by_im[..., 0] + by_re[..., 1])
         return cv2.resize(magnitude, (self.probe.columns, self.probe.rows), interpolation=cv2.INTER_AREA)
 
     def display(self, envelope: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -264,6 +264,10 @@ def test_contact_model_indentation_overrides_geometry(fat_block):
     lifted = np.full(PROBE.columns, -np.inf)
     frame = fat_block.frame(BASE_T_PHANTOM, pose, np.random.default_rng(0), indentation_m=lifted)
     assert not frame.coupled.any()
+    # A contact model claiming 2 mm of indentation where the labels hold air below the face: no coupling.
+    claimed = fat_block.frame(BASE_T_PHANTOM, probe_pose(SKIN_Z - 0.005), np.random.default_rng(0),
+                              indentation_m=np.full(PROBE.columns, 0.002))
+    assert not claimed.coupled.any()
     with pytest.raises(UltrasoundError, match="indentation_m"):
         fat_block.frame(BASE_T_PHANTOM, pose, np.random.default_rng(0), indentation_m=np.zeros(3))
     with pytest.raises(UltrasoundError, match="base_T_probe"):

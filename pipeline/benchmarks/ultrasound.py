@@ -11,6 +11,7 @@ JSON also reports how closely the two agree (grey levels).
 from __future__ import annotations
 
 import math
+import time
 
 import cv2
 import numpy as np
@@ -67,6 +68,9 @@ def _reference_line(sim: UltrasoundSimulator, point: np.ndarray, direction: np.n
     labels = sim.tissue.label_at(point + np.outer(-ind + u + 0.5 * dz, direction))
     tissue = np.flatnonzero(labels != AIR)
     first = tissue[0] if len(tissue) else n_u
+    if first * dz > p.gel_gap_m:  # air under a face the contact model calls pressed in
+        reverberation(AIR)
+        return
     lead = np.arange(n_u) < first
     labels[lead & (u <= p.gel_gap_m)] = labels[first] if (delta > 0 and first < n_u) else GEL
     beyond = np.flatnonzero(((labels == AIR) & ~lead) | (labels == BONE))
@@ -143,6 +147,11 @@ def run(repeat: int | None = None, quick: bool = False) -> dict:
 
     note(f"simulator: {n_poses} poses x {repeat}")
     seconds = median_seconds(simulator_sequence, repeat=repeat)
+    # CPU time of this process too: on a shared machine, wall time also counts waiting for a core.
+    cpu_start = time.process_time()
+    for _ in range(repeat):
+        simulator_sequence()
+    cpu_seconds = (time.process_time() - cpu_start) / repeat
     subset = poses[:: max(1, n_poses // (4 if quick else 12))]
 
     def reference_sequence() -> None:
@@ -162,6 +171,7 @@ def run(repeat: int | None = None, quick: bool = False) -> dict:
     return {
         "frames_per_s": round(frames_per_s, 1),
         "median_ms": round(1e3 * seconds / n_poses, 3),
+        "frames_per_cpu_s": round(n_poses / cpu_seconds, 1),
         "baseline_frames_per_s": round(baseline_frames_per_s, 2),
         "baseline_median_ms": round(1e3 * reference_seconds / len(subset), 2),
         "speedup": round(frames_per_s / baseline_frames_per_s, 1),
