@@ -10,8 +10,8 @@
    field is +1, outside -1), so the skin is placed with sub-voxel accuracy and no inner structure makes
    a surface. The volume is padded with air, so the surface is closed at the crop plane and at the
    field of view's border.
-4. Map the vertices through the volume's affine to metres, repair into a watertight outward mesh
-   (:mod:`acquisition.mesh_repair`) and decimate (open3d quadric decimation) to at most ``max_faces``.
+4. Map the vertices through the volume's affine, decimate (open3d quadric decimation) to at most
+   ``max_faces`` and repair into a watertight outward mesh in metres (:mod:`acquisition.mesh_repair`).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from scipy import ndimage
 from skimage.filters import threshold_otsu
 from skimage.measure import marching_cubes
 
-from acquisition.mesh_repair import MeshError, RepairedSurface, repair_surface
+from acquisition.mesh_repair import MeshError, repair_surface
 from pipeline.params import param
 
 BAND_VOXELS = 2  # half-width of the band around the mask boundary where the image places the surface
@@ -152,17 +152,18 @@ def extract_skin_surface(image: np.ndarray, affine_mm: np.ndarray,
     vertices_mm = vertices_ijk @ affine_mm[:3, :3].T + affine_mm[:3, 3]
     if np.linalg.det(affine_mm[:3, :3]) < 0:  # a mirroring affine turns the winding inside out
         faces = faces[:, ::-1]
+    repairs: tuple[str, ...] = ()
+    if len(faces) > params.max_faces:
+        before = len(faces)
+        vertices_mm, faces = _decimate(vertices_mm, faces, params.max_faces)
+        repairs = (f"decimated {before} triangles to {len(faces)}",)
     surface = repair_surface(vertices_mm * 1e-3, faces, "MRI skin surface")
-    repairs = surface.repairs
-    if len(surface.faces) > params.max_faces:
-        surface = _decimate(surface, params.max_faces)
-        repairs = repairs + (f"decimated to {len(surface.faces)} triangles",)
-    return SkinSurface(surface.vertices, surface.faces, threshold, repairs)
+    return SkinSurface(surface.vertices, surface.faces, threshold, surface.repairs + repairs)
 
 
-def _decimate(surface: RepairedSurface, max_faces: int) -> RepairedSurface:
-    """Quadric decimation (open3d) to at most ``max_faces`` triangles, repaired closed again."""
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(surface.vertices),
-                                     o3d.utility.Vector3iVector(surface.faces.astype(np.int32)))
+def _decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric decimation (open3d) to at most ``max_faces`` triangles (the caller repairs the result)."""
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),
+                                     o3d.utility.Vector3iVector(faces.astype(np.int32)))
     mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=int(max_faces * 0.98))
-    return repair_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles), "decimated MRI skin surface")
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64)
