@@ -84,6 +84,8 @@ class SimulatedFrame:
     image: np.ndarray           # (rows, columns) uint8
     coupled: np.ndarray         # (columns,) bool: the line's element couples into tissue
     indentation_m: np.ndarray   # (columns,) face point depth below the undeformed skin (< 0: gap), m
+    stress_pa: np.ndarray       # (columns,) compressive stress of each line's tissue column, Pa (times the
+                                # line's face area: the contact force the compression implies)
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
@@ -163,7 +165,7 @@ def _lens_reverberation(rf, c, r_front, r_back, spacing_m, dz, two_k0):
 @numba.njit(cache=True, error_model="numpy")
 def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_step, amplitude, occupancy_,
                   compliance, points, direction, indentation, gel_gap_m, dz, du, n_material, support_depth_m,
-                  max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back, rf, coupled,
+                  max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back, rf, coupled, stress,
                   lab_u, comp_u, strain, zd):
     """Complex reflectivity (rf: (N, C, 2) real and imaginary parts) of every scan line, before the PSF."""
     n_display = rf.shape[0]
@@ -210,7 +212,7 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
             _lens_reverberation(rf, c, r_air, lens_back, lens_spacing_m, dz, two_k0)
             continue
         n_support = min(n_support, int(support_depth_m / du) + 1, n_u)
-        strain_profile(comp_u[:n_u], n_support, du, delta, max_strain, strain[:n_u])
+        stress[c] = strain_profile(comp_u[:n_u], n_support, du, delta, max_strain, strain[:n_u])
         # Display depth (what the scanner assumes from the echo time) of each material sample's top.
         zd[0] = gap * c0 / speed[GEL]
         for k in range(n_u):
@@ -378,14 +380,15 @@ class UltrasoundSimulator:
         p = self.params
         rf = np.zeros((self.n_display, columns, 2), np.float32)
         coupled = np.zeros(columns, np.bool_)
+        stress = np.zeros(columns)
         _reflectivity(self.labels, self.origin, self.inv_spacing, self.speed, self.impedance,
                       self.attenuation_step, self.amplitude, self.occupancy, self.compliance, points, direction,
                       indentation_m, p.gel_gap_m, self.dz, self.dz, self.n_material, p.support_depth_m,
                       p.max_strain, 1.0 / p.scatterer_cell_m, self.speckle_seed, p.assumed_speed_m_s,
                       self.two_k0, p.lens_impedance_mrayl, self.lens_spacing_m, p.lens_back_reflection,
-                      rf, coupled, *self._scratch)
+                      rf, coupled, stress, *self._scratch)
         image = self.display(self.envelope(rf), rng)
-        return SimulatedFrame(image=image, coupled=coupled, indentation_m=indentation_m)
+        return SimulatedFrame(image=image, coupled=coupled, indentation_m=indentation_m, stress_pa=stress)
 
     def envelope(self, rf: np.ndarray) -> np.ndarray:
         """Envelope of the reflectivity (N, C, 2) through the PSF, resampled to (rows, columns) float32."""

@@ -254,6 +254,8 @@ def test_compression_moves_an_inclusion_up_by_the_layer_strain(indentation):
     shift = stress * (0.0015 / skin.youngs_modulus_pa * c0 / skin.speed_m_s
                       + 0.0185 / fat.youngs_modulus_pa * c0 / fat.speed_m_s)
     measured = _echo_depth(rest, rest_depth) - _echo_depth(pressed, rest_depth - shift)
+    frame = sim.frame(BASE_T_PHANTOM, probe_pose(-0.050 + indentation), np.random.default_rng(0))
+    np.testing.assert_allclose(frame.stress_pa, stress, rtol=0.02)  # sampled column vs exact layers
     _, dz = PROBE.pixel_spacing_m
     assert abs(_echo_depth(rest, rest_depth) - rest_depth) < dz
     assert measured == pytest.approx(shift, abs=0.25 * dz)
