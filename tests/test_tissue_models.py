@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from acquisition.breast_mri import BreastMRIParams, write_breast_mri
 from acquisition.paper_phantom import PHANTOM_STL
 from acquisition.tissue import LABEL, read_tissue
 from acquisition.tissue_models import TissueParams, load_tissue_model, voxelise_as_fat
@@ -51,6 +52,16 @@ def test_a_user_mesh_is_voxelised_as_fat(tmp_path):
     assert set(np.unique(model.labels)) == {LABEL["air"], LABEL["fat"]}
     volume = trimesh.Trimesh(model.surface_vertices_m, model.surface_faces).volume
     assert np.count_nonzero(model.labels) * 0.002 ** 3 == pytest.approx(volume, rel=0.03)
+
+
+def test_a_user_mri_plans_on_its_skin_and_is_voxelised_as_fat(tmp_path):
+    files = write_breast_mri(tmp_path, build(BreastMRIParams, {"voxel_size_m": 0.002}), seed=0)
+    params = build(TissueParams, {"kind": "mri", "path": str(files.image), "voxel_size_m": 0.002,
+                                  "skin": {"crop_z_m": -0.002}})
+    model = load_tissue_model(params)
+    assert closed_outward(model) and model.name == "breast_mri.nii.gz"
+    assert model.surface_vertices_m[:, 2].min() == pytest.approx(-0.110, abs=0.002)  # the nipple
+    assert set(np.unique(model.labels)) == {LABEL["air"], LABEL["fat"]}
 
 
 def test_voxelising_a_sphere_matches_its_volume():
