@@ -16,7 +16,8 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.store.scan import Scan
 
-INDENTATION_FIELDS = ("indentation", "indentation_m")  # /frames/<name>: (N,) per frame or (N, W) per line, m
+INDENTATION_FIELDS = ("indentation_m", "indentation")  # /frames/<name>: (N,) per frame or (N, W) per line, m
+INDENTATION_LIMIT_M = 0.02   # |indentation| beyond this is no measurement (e.g. a -1 "not in contact" marker)
 
 
 class ContactError(InputError):
@@ -68,11 +69,14 @@ def line_coupling(confidence: np.ndarray, probe_T_image: np.ndarray, top_depth_m
 
 
 def measured_indentation(frames: dict[str, np.ndarray], n_frames: int, columns: int) -> tuple[np.ndarray, str]:
-    """Indentation per frame and line (N, W) metres from ``/frames/indentation`` and its source:
-    ``"line"`` (stored per line), ``"frame"`` (one per frame, used for every line), ``"none"`` (zeros)."""
+    """Indentation per frame and line (N, W) metres from ``/frames/indentation_m`` (or ``indentation``)
+    and its source: ``"line"`` (stored per line), ``"frame"`` (one per frame, used for every line),
+    ``"none"`` (zeros). Negative values are gaps the gel bridged; values that are not finite or beyond
+    :data:`INDENTATION_LIMIT_M` are NaN (unknown)."""
     for name in INDENTATION_FIELDS:
         if name in frames:
             d = np.asarray(frames[name], float)
+            d = np.where(np.isfinite(d) & (np.abs(d) <= INDENTATION_LIMIT_M), d, np.nan)
             if d.shape == (n_frames,):
                 return np.repeat(d[:, None], columns, axis=1), "frame"
             if d.shape == (n_frames, columns):
@@ -92,7 +96,8 @@ def contact_points(scan: Scan, top_depth_m: float = 0.003, threshold: float = 0.
     top_depth_m : depth of the band under the face whose mean confidence decides coupling, m.
     threshold : mean confidence above which a line is coupled.
     line_stride : use every ``line_stride``-th scan line (the face is sampled finer than ICP needs).
-    correct_indentation : shift each point back along the probe axis by the measured indentation.
+    correct_indentation : shift each point back along the probe axis by the measured indentation;
+        coupled lines whose indentation is unknown are left out.
     """
     if "confidence" not in scan.frames:
         raise ContactError(f"{scan.path}: no /frames/confidence; registration needs the confidence maps to "
@@ -106,6 +111,7 @@ def contact_points(scan: Scan, top_depth_m: float = 0.003, threshold: float = 0.
     depth, source = measured_indentation(scan.frames, n, columns)
     if not correct_indentation:
         depth, source = np.zeros_like(depth), "none"
+    coupled &= np.isfinite(depth)
     frame, line = np.nonzero(coupled)
     probe_points = face_points(scan.probe_T_image, columns)[line]
     probe_points[:, 2] -= depth[frame, line]

@@ -137,7 +137,7 @@ def evaluate(registration: Registration, target: SkinTarget, true_base_T_phantom
         tre = metrics.target_registration_errors_mm(reg.mri_T_base, true_base_T_phantom, landmarks_m)
         out["tre_mm"] = {name: {"kind": metrics.landmark_kind(name), "tre_mm": v} for name, v in tre.items()}
     else:
-        out["unavailable"]["tre_mm"] = "no landmarks (lesion centroids, fiducials) given; pass --tissue with the tissue model"
+        out["unavailable"]["tre_mm"] = "no landmarks (lesion centroids, fiducials) given; pass --landmarks (JSON mm or an rbus tissue .h5)"
     lesion_tre = [v["tre_mm"] for v in out.get("tre_mm", {}).values() if v["kind"] == "lesion"]
     out["success"] = bool(reg.status == "registered"
                           and out["pose_error"]["translation_mm"] <= 1e3 * params.success_translation_m

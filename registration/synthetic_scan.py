@@ -167,9 +167,9 @@ def synthetic_scan(vertices: np.ndarray, faces: np.ndarray, assumed_base_T_phant
     frames = {"image": np.round(confidence * 200).astype(np.uint8), "confidence": confidence,
               "base_T_probe": base_T_probe_true @ noise, "time": np.arange(n) * params.frame_spacing_m / params.speed_m_s}
     if indentation == "line":
-        frames["indentation"] = measured_depth
+        frames["indentation_m"] = measured_depth
     elif indentation == "frame":
-        frames["indentation"] = measured_depth[:, probe.columns // 2]
+        frames["indentation_m"] = measured_depth[:, probe.columns // 2]
     return Scan(path=Path("<synthetic>"), frames=frames, control={}, probe_T_image=probe.probe_T_image(),
                 pixel_spacing_m=np.array(probe.pixel_spacing_m),
                 attrs={ASSUMED_POSE_ATTR: json.dumps(np.asarray(assumed_base_T_phantom, float).tolist()),

@@ -12,9 +12,11 @@ import trimesh
 
 from pipeline import cli, se3
 from pipeline.cli import main
-from pipeline.store.plan import Plan, write_plan
+from acquisition.planning import PlanParams
+from pipeline.stages.plan import make_plan
+from pipeline.store.plan import write_plan
 from registration.register import ASSUMED_POSE_ATTR
-from registration.synthetic_scan import SyntheticScanParams, default_case, raster_poses, write_scan
+from registration.synthetic_scan import SyntheticScanParams, default_case, write_scan
 
 SMALL = SyntheticScanParams(frame_spacing_m=0.004, line_spacing_m=0.012, tracking_noise_m=0.0001)  # few frames: less noise
 
@@ -82,13 +84,9 @@ def test_without_simulation_truth_the_report_says_what_it_cannot_give(files):
 def test_defaults_come_from_the_plan(files, tmp_path):
     """Without --mri, the plan next to the scan gives the skin mesh and the assumed pose."""
     root, case, assumed = files
-    phantom_T_probe, _ = raster_poses(case.vertices_m, case.faces, SMALL, np.random.default_rng(1))
-    n = len(phantom_T_probe)
-    write_plan(tmp_path / "plan.h5", Plan(base_T_probe=assumed @ phantom_T_probe, phantom_T_probe=phantom_T_probe,
-                                          s=np.arange(n) * 0.004, segment=np.zeros(n, np.int64),
-                                          surface_vertices_m=case.vertices_m, surface_faces=case.faces,
-                                          base_T_phantom=assumed, path_kind="raster", path_params={},
-                                          variant=1, variant_name="as planned"))
+    plan = make_plan(case.vertices_m, case.faces, PlanParams(path="raster", line_spacing_m=0.02, drop_misses=True),
+                     base_T_phantom=assumed)
+    write_plan(tmp_path / "plan.h5", plan)
     (tmp_path / "scan.h5").write_bytes((root / "scan.h5").read_bytes())
     assert main(["register", "--scan", str(tmp_path / "scan.h5"), "--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "registration.json").read_text())

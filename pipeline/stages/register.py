@@ -3,11 +3,13 @@
 Inputs and where their defaults come from:
 
 - the scan (tracked poses, confidence maps, measured indentation): ``out_dir/scan.h5``;
-- the MRI skin mesh (phantom = MRI frame, metres): given, else the plan's surface (``out_dir/plan.h5``);
+- the plan: given, else the scan's ``@plan_file`` when that exists, else ``out_dir/plan.h5`` if present;
+- the MRI skin mesh (phantom = MRI frame, metres): given, else the plan's surface;
 - the assumed ``base_T_phantom`` (the start): given, else the plan's, else the scan attribute
   :data:`registration.register.ASSUMED_POSE_ATTR`; none at all starts from a global alignment;
 - simulation truth for evaluation only: the scan's ``/ground_truth/base_T_phantom`` (else the plan's),
-  and landmarks (lesion centroids, fiducials) when given.
+  and landmarks (lesion centroids, fiducials): given, else those of the tissue model named by the
+  scan's own ``@config`` (what ``rbus scan`` simulated), else none.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 
 from pipeline import se3
 from pipeline.config import RunConfig
+from pipeline.params import build
 from pipeline.progress import say
 from pipeline.recording import stage_recording
 from pipeline.store.plan import read_plan
@@ -36,6 +39,17 @@ def assumed_from_scan(attrs: dict) -> np.ndarray | None:
     return None if text is None else se3.check_rigid(np.array(json.loads(text), float), f"scan @{ASSUMED_POSE_ATTR}")
 
 
+def landmarks_from_scan(attrs: dict) -> tuple[dict[str, np.ndarray] | None, str]:
+    """Landmarks of the tissue model the scan was simulated on (its ``@config``), and where they came
+    from or why there are none."""
+    if "config" not in attrs:
+        return None, "the scan names no simulation config; pass --landmarks (JSON mm or tissue .h5)"
+    from acquisition.tissue_models import load_tissue_model
+    scan_config = build(RunConfig, json.loads(attrs["config"]), "scan @config")
+    landmarks = load_tissue_model(scan_config).landmarks_m
+    return (landmarks or None), f"tissue model of the scan's @config ({scan_config.tissue.kind})"
+
+
 def run(config: RunConfig, out_dir: str | Path, *, scan_file: str | Path | None = None,
         plan_file: str | Path | None = None, surface: tuple[np.ndarray, np.ndarray] | None = None,
         surface_name: str = "", base_T_phantom: np.ndarray | None = None,
@@ -45,8 +59,10 @@ def run(config: RunConfig, out_dir: str | Path, *, scan_file: str | Path | None 
     out_dir = Path(out_dir)
     params = config.register
     scan_path = Path(scan_file) if scan_file is not None else out_dir / "scan.h5"
-    plan_path = Path(plan_file) if plan_file is not None else out_dir / "plan.h5"
     scan = read_scan(scan_path, with_ground_truth=True)
+    if plan_file is None and Path(str(scan.attrs.get("plan_file", ""))).is_file():
+        plan_file = scan.attrs["plan_file"]
+    plan_path = Path(plan_file) if plan_file is not None else out_dir / "plan.h5"
     plan = read_plan(plan_path, with_ground_truth=True) if (plan_file is not None or plan_path.is_file()) else None
     inputs = {"scan": str(scan_path)}
     if surface is None:
@@ -64,10 +80,13 @@ def run(config: RunConfig, out_dir: str | Path, *, scan_file: str | Path | None 
     else:
         assumed = assumed_from_scan(scan.attrs)
         inputs["assumed_base_T_phantom"] = f"{scan_path} @{ASSUMED_POSE_ATTR}" if assumed is not None else "none"
-    inputs["landmarks"] = f"{len(landmarks_m)} given" if landmarks_m else "none"
     truth = scan.ground_truth.get("base_T_phantom")
     if truth is None and plan is not None:
         truth = plan.true_base_T_phantom
+    if landmarks_m:
+        inputs["landmarks"] = f"{len(landmarks_m)} given"
+    elif truth is not None:
+        landmarks_m, inputs["landmarks"] = landmarks_from_scan(scan.attrs)
     target = SkinTarget(*surface, spacing_m=params.target_spacing_m, seed=config.seed)
     say(f"register: {scan.n_frames} frames, skin target of {len(target.cloud.points)} samples")
     registration = register_scan(scan, target, None if assumed is None else se3.inv(assumed), params, seed=config.seed)
