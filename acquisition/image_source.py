@@ -42,10 +42,17 @@ class ImageSource:
         self._last: np.ndarray | None = None
         self._last_confidence: np.ndarray | None = None
 
-    def frame(self, base_T_phantom: np.ndarray, base_T_probe: np.ndarray, indentation_m: np.ndarray,
+    def frame(self, base_T_phantom: np.ndarray, base_T_probe: np.ndarray, contact_indentation_m: np.ndarray,
               rng: np.random.Generator, dropout: str = "none") -> SourcedFrame:
-        """Acquire one frame; ``dropout`` "frozen" repeats the last delivered image, "black" sends zeros."""
-        sim = self.simulator.frame(base_T_phantom, base_T_probe, rng, indentation_m=indentation_m)
+        """Acquire one frame; ``dropout`` "frozen" repeats the last delivered image, "black" sends zeros.
+
+        ``contact_indentation_m`` (columns,) is the contact model's indentation per line (>= 0); where
+        it is 0 the line's gap to the skin (which decides gel coupling) comes from the geometry.
+        """
+        gap = self.simulator.indentation(base_T_phantom, base_T_probe,
+                                         max_gap_m=2.0 * self.simulator.params.gel_gap_m)
+        indentation = np.where(contact_indentation_m > 0.0, contact_indentation_m, np.minimum(gap, 0.0))
+        sim = self.simulator.frame(base_T_phantom, base_T_probe, rng, indentation_m=indentation)
         if dropout == "frozen" and self._last is not None:
             image = self._last
         elif dropout == "black":

@@ -31,7 +31,7 @@ class ReachabilityParams:
 
     position_tolerance_m: float = param(1e-4, lo=1e-7, hi=0.01, doc="accepted position residual, m")
     rotation_tolerance_rad: float = param(1e-3, lo=1e-6, hi=0.1, doc="accepted rotation residual, rad")
-    limit_margin_rad: float = param(0.02, lo=0.0, hi=0.5, doc="required distance from every joint limit, rad")
+    limit_margin_rad: float = param(0.1, lo=0.0, hi=0.5, doc="required distance from every joint limit, rad")
     damping: float = param(0.05, lo=1e-6, hi=10.0, doc="damped-least-squares damping (m, rad scale)")
     iterations: int = param(200, lo=1, hi=10000, doc="largest number of IK iterations per waypoint")
     check_offsets_m: tuple[float, ...] = param((0.0,), lo=-0.3, hi=0.3,

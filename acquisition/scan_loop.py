@@ -33,6 +33,8 @@ from acquisition.trajectory import SERVO_ACTIVE, ExitTrajectory, Phase, ScanTraj
 from pipeline import se3
 from pipeline.params import param
 
+# Indentation stored for a line with no skin within reach ahead of its face (m).
+NO_SKIN_M = -1.0
 # Frames are recorded in these phases (the probe near or on the tissue).
 RECORDED_PHASES = (Phase.DESCEND, Phase.SETTLE, Phase.SCAN, Phase.LIFT)
 
@@ -89,26 +91,22 @@ class ClosedLoopScan:
 
     Parameters
     ----------
-    robot : FRI-like robot session (simulated): ``measure() -> (q, dq, tau_ext)``, ``send(tau)``,
-        ``step()`` one physics step, ``dt_s``, ``control_period_s``, ``probe_pose()`` (truth),
-        ``contact_state()`` -> (indentation per line (C,), flange wrench (6,), normal force N),
-        ``set_base_T_phantom(T)``; and ``forward_kinematics(q)`` of the robot model (the tracked pose).
-    controller : the SAIP controller: ``torques(q, dq, tau_ext, base_T_desired) -> (tau, log dict)``.
+    session : the robot (:class:`acquisition.robot_session.RobotSession`): its FRI-like interface, SAIP
+        controller and model, and the simulation truth the scanner needs.
     image_source : frames and confidence maps.
     trajectory : the reference in time.
-    servo_params, scan_params : configuration.
-    feedforward : planned-surface feed-forward (the ``pd_ff`` controller), or None.
+    servo_params, scan_params, probe : configuration.
     base_T_phantom : the TRUE phantom pose at the start (faults may move it).
     faults : the fault schedule.
     rng : one Generator for electronic and tracking noise.
+    feedforward : planned-surface feed-forward (the ``pd_ff`` controller), or None.
     """
 
-    def __init__(self, robot, controller, image_source: ImageSource, trajectory: ScanTrajectory,
+    def __init__(self, session, image_source: ImageSource, trajectory: ScanTrajectory,
                  servo_params: ServoParams, scan_params: ScanParams, probe: ProbeParams,
                  base_T_phantom: np.ndarray, faults: FaultSchedule, rng: np.random.Generator,
                  feedforward: SurfaceFeedforward | None = None):
-        self.robot = robot
-        self.controller = controller
+        self.session = session
         self.images = image_source
         self.trajectory = trajectory
         self.servo_params = servo_params
@@ -124,116 +122,118 @@ class ClosedLoopScan:
     def run(self, on_frame=None, on_control=None, max_duration_s: float | None = None) -> ScanResult:
         """Run to the end of the trajectory (or a safety stop). ``on_frame(dict)`` receives every recorded
         frame (the scan.h5 frame fields), ``on_control(dict)`` every control row."""
-        robot, p = self.robot, self.params
-        period = robot.control_period_s
-        steps_per_control = max(1, int(round(period / robot.dt_s)))
+        session, p = self.session, self.params
+        fri, controller = session.fri, session.controller
+        period = session.control_period_s
         image_period = 1.0 / p.image_rate_hz
-        reference = self.trajectory
-        ticks = np.arange(0.0, reference.duration_s + period / 2, period)
-        phases, refs, s_ref = reference.sample(ticks)
-        stop_reason = "completed"
-        next_image = 0.0
-        last_frame_t = None
-        last_live_t = 0.0
-        lost_since = None
+        ticks = np.arange(0.0, self.trajectory.duration_s + period / 2, period)
+        phases, refs, s_ref = self.trajectory.sample(ticks)
+        limit = ticks[-1] if max_duration_s is None else min(max_duration_s, ticks[-1])
+        self._stop_reason = "completed"
+        self._last_frame_t = None
+        self._last_live_t = 0.0
+        self._lost_since = None
+        self._measured_pose = None
+        self._summary = {name: [] for name in ("s_m", "c_mean", "adj_z_m", "adj_theta_rad", "force_n",
+                                               "indentation_m", "contact")}
         n_frames = 0
-        k = 0
+        next_image = 0.0
         phantom_now = self.base_T_phantom0
-        summary: dict[str, list] = {name: [] for name in ("s_m", "c_mean", "adj_z_m", "adj_theta_rad", "force_n",
-                                                          "indentation_m", "contact")}
-        limit = reference.duration_s if max_duration_s is None else min(max_duration_s, reference.duration_s)
-        measured_pose = None
-        while k < len(ticks) and ticks[k] <= limit:
+        k = 0
+        while k < len(ticks) and ticks[k] <= limit + 1e-9:
             t = ticks[k]
             phase = Phase(int(phases[k]))
             shifted = self.faults.phantom_offset(t) @ self.base_T_phantom0
             if not np.array_equal(shifted, phantom_now):
                 phantom_now = shifted
-                robot.set_base_T_phantom(phantom_now)
-            q, dq, tau_ext = robot.measure()
-            ref_T_adj = self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4)
+                session.move_tissue(phantom_now)
+            measurement = fri.read()
             base_T_ref = refs[k]
+            ref_T_adj = self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4)
             base_T_vs = base_T_ref @ ref_T_adj
-            tau, log = self.controller.torques(q, dq, tau_ext, base_T_vs)
-            robot.send(tau)
+            tau = controller.step(measurement.q, base_T_vs, t)
             if on_control is not None:
-                on_control({"time": t, "q": q, "dq": dq, "tau": tau, **log})
+                on_control(session.control_row(measurement, base_T_vs))
             if t + 1e-9 >= next_image and phase != Phase.DONE:
                 next_image += image_period
-                frame = self._image(t, phase, s_ref[k], q, base_T_ref, base_T_vs, phantom_now, last_frame_t,
-                                    measured_pose)
-                if frame["image_valid"]:
-                    last_live_t = t
-                if frame["tracking_valid"]:
-                    measured_pose = frame["base_T_probe"]
-                last_frame_t = t
+                frame = self._image(t, phase, s_ref[k], measurement.q, base_T_ref, base_T_vs, phantom_now)
                 if phase in RECORDED_PHASES:
                     n_frames += 1
                     if on_frame is not None:
                         on_frame(frame)
                 if phase == Phase.SCAN:
-                    for name, key in (("s_m", "s_m"), ("c_mean", "c_mean"), ("adj_z_m", "adj_z_m"),
-                                      ("adj_theta_rad", "adj_theta_rad"), ("force_n", "contact_force_n"),
-                                      ("contact", "contact_fraction")):
-                        summary[name].append(frame[key])
-                    pressed = frame["indentation_m"][frame["coupled"]]
-                    summary["indentation_m"].append(float(np.mean(np.maximum(pressed, 0.0))) if len(pressed) else 0.0)
-                    reason = self._stop_reason(t, frame, last_live_t)
-                    lost = frame["c_mean"] < p.contact_confidence and frame["servo_limited"]
-                    lost_since = (lost_since if lost_since is not None else t) if lost else None
-                    if reason is None and self.servo_params.enabled and lost_since is not None \
-                            and t - lost_since > p.contact_timeout_s:
-                        reason = "contact lost (servo at its bound)"
+                    self._collect(frame)
+                    reason = self._stop_check(t, frame)
                     if reason is not None:
-                        stop_reason = reason
-                        exit_ = ExitTrajectory(base_T_vs, reference.base_T_start, t, reference.params)
+                        self._stop_reason = reason
+                        exit_ = ExitTrajectory(base_T_vs, self.trajectory.base_T_start, t, self.trajectory.params)
                         tail = np.arange(t + period, exit_.end_s + period / 2, period)
                         new_phases, new_refs, _ = exit_.sample(tail)
                         ticks = np.concatenate([ticks[:k + 1], tail])
                         phases = np.concatenate([phases[:k + 1], new_phases])
                         refs = np.concatenate([refs[:k + 1], new_refs])
                         s_ref = np.concatenate([s_ref[:k + 1], np.full(len(tail), s_ref[k])])
-                        self.servo.reset(np.eye(4))
+                        self.servo.reset()
                         limit = ticks[-1]
-            for _ in range(steps_per_control):
-                robot.step()
+            fri.command(tau)
             k += 1
-        return ScanResult(stop_reason=stop_reason, n_frames=n_frames, duration_s=float(ticks[min(k, len(ticks) - 1)]),
-                          summary={name: np.asarray(v, float) for name, v in summary.items()})
+        return ScanResult(stop_reason=self._stop_reason, n_frames=n_frames, duration_s=float(fri.time_s),
+                          summary={name: np.asarray(v, float) for name, v in self._summary.items()})
 
-    def _stop_reason(self, t: float, frame: dict, last_live_t: float) -> str | None:
-        if t - last_live_t > self.params.image_timeout_s:
+    def _collect(self, frame: dict) -> None:
+        """Keep what the experiment table needs from a SCAN-phase frame."""
+        s = self._summary
+        for name, key in (("s_m", "s_m"), ("c_mean", "c_mean"), ("adj_z_m", "adj_z_m"),
+                          ("adj_theta_rad", "adj_theta_rad"), ("force_n", "contact_force_n"),
+                          ("contact", "contact_fraction")):
+            s[name].append(float(frame[key]))
+        pressed = frame["indentation_m"][frame["coupled"]]
+        s["indentation_m"].append(float(np.mean(np.maximum(pressed, 0.0))) if len(pressed) else 0.0)
+
+    def _stop_check(self, t: float, frame: dict) -> str | None:
+        """A reason to stop safely now, or None."""
+        p = self.params
+        if t - self._last_live_t > p.image_timeout_s:
             return "image feed lost"
+        lost = frame["c_mean"] < p.contact_confidence and bool(frame["servo_limited"])
+        self._lost_since = (self._lost_since if self._lost_since is not None else t) if lost else None
+        if self.servo_params.enabled and self._lost_since is not None and t - self._lost_since > p.contact_timeout_s:
+            return "contact lost (servo at its bound)"
         return None
 
-    def _image(self, t, phase, s_m, q, base_T_ref, base_T_vs, phantom_now, last_frame_t, measured_pose) -> dict:
+    def _image(self, t, phase, s_m, q, base_T_ref, base_T_vs, phantom_now) -> dict:
         """Acquire, compute features, step the servo and return the frame's fields."""
-        robot, p = self.robot, self.params
-        indentation, wrench, force = robot.contact_state()
-        true_pose = robot.probe_pose()
-        src = self.images.frame(phantom_now, true_pose, indentation, self.rng,
+        session, p = self.session, self.params
+        true_pose = session.true_probe_pose()
+        src = self.images.frame(phantom_now, true_pose, session.contact_indentation(), self.rng,
                                 dropout=self.faults.image_dropout(t))
+        if src.valid:
+            self._last_live_t = t
         f = servo_features(src.confidence, self.probe, self.top_rows, self.servo_params.c_set)
         tracking_valid = not self.faults.tracking_lost(t)
-        tracked = robot.forward_kinematics(q) @ tracking_noise(self.rng, p.tracking_noise_m, p.tracking_noise_rad)
-        if not tracking_valid:
-            tracked = measured_pose if measured_pose is not None else tracked
+        tracked = session.forward_kinematics(q) @ tracking_noise(self.rng, p.tracking_noise_m, p.tracking_noise_rad)
+        if tracking_valid:
+            self._measured_pose = tracked
+        elif self._measured_pose is not None:
+            tracked = self._measured_pose
         dz = dtheta = 0.0
         limited = False
         if self.servo_params.enabled and phase in SERVO_ACTIVE and src.valid:
-            dt = t - last_frame_t if last_frame_t is not None else 1.0 / p.image_rate_hz
-            ff = (self.feedforward.rate(s_m, phase == Phase.SCAN) if self.feedforward is not None else (0.0, 0.0))
+            dt = t - self._last_frame_t if self._last_frame_t is not None else 1.0 / p.image_rate_hz
+            ff = self.feedforward.rate(s_m, phase == Phase.SCAN) if self.feedforward is not None else (0.0, 0.0)
             step = self.servo.step(f, dt, ff)
             dz, dtheta, limited = step.dz_m, step.dtheta_rad, step.limited
-            base_T_vs = base_T_ref @ step.ref_T_adj
+        self._last_frame_t = t
         adj_x, adj_z, adj_theta = planar_parameters(self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4))
+        indentation = src.indentation_m
         frame = {"image": src.image, "confidence": src.confidence, "base_T_probe": tracked, "time": t,
-                 "base_T_ref": base_T_ref, "base_T_vs": base_T_vs, "contact_wrench": wrench,
-                 "indentation_m": np.where(np.isfinite(src.indentation_m), src.indentation_m, -1.0),
+                 "base_T_ref": base_T_ref, "base_T_vs": base_T_vs, "contact_wrench": session.flange_wrench(),
+                 "indentation_m": np.where(np.isfinite(indentation), indentation, NO_SKIN_M),
                  "coupled": src.coupled, "ground_truth/base_T_probe": true_pose,
                  "ground_truth/base_T_phantom_now": phantom_now,
                  "phase": int(phase), "s_m": s_m, "image_valid": src.valid, "tracking_valid": tracking_valid,
                  "dz_m": dz, "dtheta_rad": dtheta, "adj_x_m": adj_x, "adj_z_m": adj_z, "adj_theta_rad": adj_theta,
-                 "servo_limited": limited, "contact_force_n": force, "contact_fraction": float(np.mean(src.coupled))}
+                 "servo_limited": limited, "contact_force_n": session.contact_force_n(),
+                 "contact_fraction": float(np.mean(src.coupled))}
         frame.update(dict(zip(FEATURE_NAMES, f.as_array())))
         return frame

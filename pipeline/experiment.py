@@ -81,7 +81,7 @@ def _plans(config: "RunConfig", tissue, out_dir: Path, params: ExperimentParams)
 def scan_one(config: "RunConfig", plan_file: str, path: int, mode: str, repetition: int, placement_mm: float,
              placement_deg: float, scan_file: str | None) -> dict:
     """One scan of the experiment (runs in a worker process); returns its summary."""
-    from pipeline.stages.scan import prepare, scan_to_file
+    from pipeline.stages.scan import open_scan_file, prepare, scan_to_file
 
     controller = CONTROLLER[mode]
     servo = dataclasses.replace(config.servo, enabled=controller is not None,
@@ -93,8 +93,9 @@ def scan_one(config: "RunConfig", plan_file: str, path: int, mode: str, repetiti
     placed = plan.true_base_T_phantom @ se3.random_perturbation(rng, placement_mm * 1e-3, np.deg2rad(placement_deg))
     loop = prepare(config, plan, tissue, placed, seed=config.seed * 1000 + repetition)
     if scan_file is not None:
-        result = scan_to_file(loop, Path(scan_file), {"variant": path, "mode": mode, "repetition": repetition},
-                              overwrite=True)
+        writer = open_scan_file(scan_file, placed, {"variant": path, "mode": mode, "repetition": repetition},
+                                overwrite=True)
+        result = scan_to_file(loop, writer)
     else:
         result = loop.run()
     return {"path": path, "mode": mode, "repetition": repetition,

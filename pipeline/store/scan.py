@@ -125,6 +125,20 @@ class ScanWriter:
         self._n_control += 1
         self._f.attrs["n_control"] = self._n_control
 
+    def append_control_rows(self, rows: dict[str, np.ndarray]) -> None:
+        """Append a block of control-rate rows at once, each field (k, ...) (one resize per field, so a
+        200 Hz log costs little); flushed with the next frame."""
+        missing = set(self._control_names) ^ set(rows)
+        if missing:
+            raise ValueError(f"{self.path}: control block: fields {sorted(missing)} missing or undeclared")
+        k = len(rows[self._control_names[0]]) if self._control_names else 0
+        for name in self._control_names:
+            ds = self._datasets["control", name]
+            ds.resize(self._n_control + k, axis=0)
+            ds[self._n_control:] = rows[name]
+        self._n_control += k
+        self._f.attrs["n_control"] = self._n_control
+
     def _append(self, group: str, names: tuple, values: dict, row: int) -> None:
         missing = set(names) - set(values)
         extra = set(values) - set(names)
@@ -135,6 +149,11 @@ class ScanWriter:
             ds = self._datasets[group, name]
             ds.resize(row + 1, axis=0)
             ds[row] = values[name]
+
+    def set_attrs(self, values: dict) -> None:
+        """Set root attributes (e.g. why the scan stopped) while writing."""
+        for key, value in values.items():
+            self._f.attrs[key] = json.dumps(value) if isinstance(value, (dict, list, tuple)) else value
 
     def close(self, complete: bool = True) -> None:
         """Close the file; ``complete`` marks the scan finished (a crash leaves it False)."""

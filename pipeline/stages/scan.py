@@ -1,0 +1,185 @@
+"""The scan stage: ``plan.h5`` -> closed-loop acquisition -> ``scan.h5`` (+ recording).
+
+Before the robot moves, every waypoint (and the waypoint moved by the servo's translation bound along
+the probe axis) is checked for reach and joint limits on the robot model; the first bad one is named.
+Then the closed loop (:mod:`acquisition.scan_loop`) runs on the simulated robot and scanner; each frame
+is appended to ``scan.h5`` and flushed, so a scan killed mid-way leaves every frame so far readable.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+
+from acquisition.confidence import ConfidenceMapper
+from acquisition.faults import FaultSchedule
+from acquisition.image_source import ImageSource
+from acquisition.placement import true_base_T_phantom
+from acquisition.probe import ProbeParams
+from acquisition.raycast import SurfaceRaycaster
+from acquisition.reachability import check_path
+from acquisition.robot_session import CONTROL_FIELDS, RobotSession
+from acquisition.scan_loop import ClosedLoopScan, ScanResult, frame_fields
+from acquisition.servo_features import FEATURE_NAMES
+from acquisition.surface_feedforward import SurfaceFeedforward
+from acquisition.trajectory import Phase, ScanTrajectory, along_axis
+from acquisition.ultrasound import UltrasoundSimulator
+from pipeline import se3
+from pipeline.config import RunConfig
+from pipeline.params import to_dict
+from pipeline.progress import say
+from pipeline.recording import stage_recording
+from pipeline.store.plan import Plan, read_plan
+from pipeline.store.scan import ScanWriter
+
+SCAN_FILE = "scan.h5"
+_NOISE_STREAM = zlib.crc32(b"scan-noise")
+# The control log goes to the recording at most this often (s); scan.h5 holds every row.
+_RECORD_CONTROL_PERIOD_S = 0.02
+
+
+def prepare(config: RunConfig, plan: Plan, tissue, base_T_phantom: np.ndarray, seed: int) -> ClosedLoopScan:
+    """Everything one scan needs, after the reachability check. ``base_T_phantom`` is the TRUE pose."""
+    probe = ProbeParams()
+    session = RobotSession(tissue, base_T_phantom, probe, saip=getattr(config, "saip", None),
+                           contact=getattr(config, "contact", None), scene=getattr(config, "scene", None))
+    waypoints = plan.base_T_probe
+    start = along_axis(waypoints[0], -(config.trajectory.approach_height_m + config.scan.start_clearance_m))
+    bound = config.servo.max_translation_m if config.servo.enabled else 0.0
+    reach = replace(config.reachability, check_offsets_m=tuple(sorted({0.0, -bound, bound})))
+    m = session.model
+    q_start = check_path(m.model, m.data, m.probe_frame, start[None], np.zeros(1), session.q_home,
+                         replace(reach, check_offsets_m=(0.0,)))[0]
+    check_path(m.model, m.data, m.probe_frame, waypoints, plan.s, q_start, reach)
+    session.reset(q_start)
+    trajectory = ScanTrajectory(waypoints, plan.s, session.forward_kinematics(q_start), config.trajectory)
+    feedforward = None
+    if config.servo.controller == "pd_ff":
+        feedforward = SurfaceFeedforward(SurfaceRaycaster(plan.surface_vertices_m, plan.surface_faces),
+                                         plan.base_T_phantom, trajectory, probe)
+    simulator = UltrasoundSimulator(tissue, probe, config.ultrasound, speckle_seed=config.seed)
+    images = ImageSource(simulator, ConfidenceMapper(), black_level=config.scan.black_level)
+    return ClosedLoopScan(session, images, trajectory, config.servo, config.scan, probe, base_T_phantom,
+                          FaultSchedule(config.faults, trajectory.starts[Phase.SCAN]),
+                          np.random.default_rng([seed, _NOISE_STREAM]), feedforward)
+
+
+def open_scan_file(path: str | Path, base_T_phantom: np.ndarray, attrs: dict, overwrite: bool,
+                   probe: ProbeParams = ProbeParams()) -> ScanWriter:
+    """A new scan.h5 with this loop's fields; refuses to replace a finished scan unless ``overwrite``."""
+    return ScanWriter(path, (probe.rows, probe.columns), probe.probe_T_image(), probe.pixel_spacing_m,
+                      frame_fields=frame_fields(probe),
+                      control_fields={name: (shape, np.float64) for name, shape in CONTROL_FIELDS.items()},
+                      attrs=attrs, ground_truth={"base_T_phantom": base_T_phantom}, overwrite=overwrite)
+
+
+def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStream | None = None) -> ScanResult:
+    """Run ``loop``, appending every frame (flushed) and the control log to ``writer`` (and logging to
+    ``rec``); closes the writer, marking the scan complete. Control rows are written in blocks, one per
+    frame."""
+    pending: list[dict] = []
+    last_logged = [-np.inf]
+
+    def write_pending() -> None:
+        if pending:
+            writer.append_control_rows({k: np.stack([np.asarray(r[k], float) for r in pending])
+                                        for k in CONTROL_FIELDS})
+            pending.clear()
+
+    def on_control(row: dict) -> None:
+        pending.append(row)
+        if rec is not None and row["time"] - last_logged[0] >= _RECORD_CONTROL_PERIOD_S:
+            last_logged[0] = row["time"]
+            log_control(rec, row)
+
+    def on_frame(frame: dict) -> None:
+        write_pending()
+        writer.append_frame(frame)
+        if rec is not None:
+            log_frame(rec, frame, loop.probe, loop.session)
+
+    with writer:
+        result = loop.run(on_frame=on_frame, on_control=on_control)
+        write_pending()
+        writer.set_attrs({"stop_reason": result.stop_reason})
+    return result
+
+
+def run(config: RunConfig, out_dir: str | Path, plan_file: str | Path | None = None, force: bool = False,
+        scan_file: str | Path | None = None) -> Path:
+    """Scan the plan (default ``out_dir/plan.h5``) into ``out_dir/scan.h5`` and the recording."""
+    from acquisition.tissue_models import load_tissue_model
+
+    out_dir = Path(out_dir)
+    plan_path = Path(plan_file) if plan_file is not None else out_dir / "plan.h5"
+    path = Path(scan_file) if scan_file is not None else out_dir / SCAN_FILE
+    plan = read_plan(plan_path, with_ground_truth=True)
+    truth = plan.true_base_T_phantom if plan.true_base_T_phantom is not None else true_base_T_phantom(config.placement)
+    attrs = {"plan_file": str(plan_path), "variant": plan.variant, "servo": bool(config.servo.enabled),
+             "controller": config.servo.controller, "seed": config.seed, "config": to_dict(config),
+             "feature_names": list(FEATURE_NAMES)}
+    writer = open_scan_file(path, truth, attrs, overwrite=force)
+    try:
+        tissue = load_tissue_model(config)
+        loop = prepare(config, plan, tissue, truth, config.seed)
+    except BaseException:
+        writer.close(complete=False)
+        path.unlink(missing_ok=True)
+        raise
+    say(f"scan: {len(plan)} waypoints, {plan.s[-1] * 1e3:.0f} mm at {config.trajectory.scan_speed_m_s * 1e3:.0f} mm/s, "
+        f"servo {'on (' + config.servo.controller + ')' if config.servo.enabled else 'off'} -> {path}")
+    with stage_recording(out_dir, "scan") as rec:
+        log_static(rec, tissue, truth, plan)
+        result = scan_to_file(loop, writer, rec=rec)
+    say(f"scan: {result.n_frames} frames, {result.duration_s:.1f} s simulated, stop: {result.stop_reason}")
+    return path
+
+
+def log_static(rec: rr.RecordingStream, tissue, base_T_phantom: np.ndarray, plan: Plan) -> None:
+    """The tissue surface at its true pose and the reference path."""
+    rec.log("world/phantom", rr.Mesh3D(vertex_positions=se3.apply(base_T_phantom, tissue.surface_vertices_m),
+                                       triangle_indices=tissue.surface_faces, albedo_factor=[235, 200, 170, 140]),
+            static=True)
+    rec.log("world/scan/reference_path", rr.LineStrips3D([plan.base_T_probe[:, :3, 3]], colors=[40, 200, 80],
+                                                         radii=0.0004), static=True)
+
+
+def _quad(probe: ProbeParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The image plane in the probe frame: corners, two triangles, texture coordinates."""
+    half, depth = probe.aperture_m / 2, probe.depth_m
+    corners = np.array([[-half, 0, 0], [half, 0, 0], [half, 0, depth], [-half, 0, depth]])
+    return corners, np.array([[0, 1, 2], [0, 2, 3]]), np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
+
+
+def log_frame(rec: rr.RecordingStream, frame: dict, probe: ProbeParams, session: RobotSession) -> None:
+    """One frame: the probe and robot moving, the image textured in place, the maps and the time series."""
+    rec.set_time("time", duration=float(frame["time"]))
+    true_pose = frame["ground_truth/base_T_probe"]
+    rec.log("world/probe", rr.Transform3D(translation=true_pose[:3, 3], mat3x3=true_pose[:3, :3]))
+    corners, triangles, uv = _quad(probe)
+    rgb = np.repeat(frame["image"][..., None], 3, axis=2)
+    rec.log("world/probe/image_plane", rr.Mesh3D(vertex_positions=corners, triangle_indices=triangles,
+                                                 vertex_texcoords=uv, albedo_texture=rgb))
+    rec.log("world/robot", rr.LineStrips3D([session.link_positions()], colors=[255, 140, 0], radii=0.02))
+    rec.log("world/scan/base_T_ref", rr.Points3D([frame["base_T_ref"][:3, 3]], colors=[40, 200, 80], radii=0.0015))
+    rec.log("world/scan/base_T_vs", rr.Points3D([frame["base_T_vs"][:3, 3]], colors=[230, 60, 200], radii=0.0015))
+    rec.log("image/ultrasound", rr.Image(frame["image"]))
+    rec.log("image/confidence", rr.Image((np.clip(frame["confidence"], 0, 1) * 255).astype(np.uint8)))
+    rec.log("plots/confidence/c_mean", rr.Scalars(frame["c_mean"]))
+    rec.log("plots/servo/z_mm", rr.Scalars(frame["adj_z_m"] * 1e3))
+    rec.log("plots/servo/theta_deg", rr.Scalars(np.rad2deg(frame["adj_theta_rad"])))
+    rec.log("plots/contact/force_n", rr.Scalars(frame["contact_force_n"]))
+
+
+def log_control(rec: rr.RecordingStream, row: dict) -> None:
+    """Energy, power, SAIP scalings and tank levels of one control row."""
+    rec.set_time("time", duration=float(row["time"]))
+    for path, keys in (("plots/energy", ("total_energy_j", "kinetic_energy_j", "spring_energy_j")),
+                       ("plots/power", ("motion_power_w", "controller_power_w")), ("plots/saip", ("lambda", "beta"))):
+        for key in keys:
+            rec.log(f"{path}/{key}", rr.Scalars(float(row[key])))
+    rec.log("plots/tanks/energy", rr.Scalars(np.asarray(row["tank_energy_j"], float)))
