@@ -10,7 +10,7 @@ through FRI:
    (:mod:`acquisition.spatial_spring`) mapped by the probe Jacobian, joint damping ``-B dq``, and
    compensation of Coriolis/centrifugal torques (and gravity, if ``compensate_gravity``; on the real
    robot the KUKA controller does that). Friction is not modelled (F^ = 0). A joint-limit spring acts
-   only within ``joint_limit_margin_rad`` of a position limit.
+   only within ``joint_limit_margin_rad`` of a position limit (its torque also goes through the tanks).
 3. Energy limit (eqs. 6-8): ``E_tot = T + V``; above ``max_energy_j`` the spring stiffness is scaled by
    ``lambda = (Emax - T) / V`` clamped to [0, 1].
 4. Power limit (eqs. 9-11): the motion power ``P_m = (J^T W - B dq)^T dq``; above ``max_power_w`` the
@@ -22,8 +22,8 @@ through FRI:
    ``tau_o,n = tau_c,n H_n / epsilon``: a small control action remains. The tank is charged or drained by
    exactly the energy its torque exchanged with the joint, ``-tau_o,n (q_n(k) - q_n(k-1))`` (the work of a
    torque held for one period), capped at ``tank_max_energy_j``. Because that exchange is only known after
-   the period, each torque is also limited so that the drain predicted from the current velocity is at
-   most half the tank, which keeps the tanks from going negative in discrete time.
+   the period, each torque is also bounded by ``H_n / (v_n * period)`` with ``v_n`` the joint's velocity
+   limit (or twice its current speed, if faster): one period cannot drain more than the tank holds.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ class SaipParams:
     coupling_stiffness_n: tuple[float, float, float] = param(
         (0.0, 0.0, 0.0), lo=-100.0, hi=100.0, doc="Kc (diagonal) coupling co-stiffness, N")
     joint_damping_nms_per_rad: tuple[float, ...] = param(
-        (3.0, 3.0, 2.0, 2.0, 1.0, 0.5, 0.3), lo=0.0, hi=100.0, doc="B per joint A1..A7, N m s/rad")
+        (4.0, 4.0, 3.0, 3.0, 2.0, 1.2, 0.8), lo=0.0, hi=100.0, doc="B per joint A1..A7, N m s/rad")
     energy_limit: bool = param(True, doc="scale the stiffness so that T + V <= Emax (eq. 7)")
     max_energy_j: float = param(0.2, lo=0.001, hi=50.0, doc="Emax, J")
     power_limit: bool = param(True, doc="scale the damping so that the motion power <= Pmax (eq. 10)")
@@ -73,7 +73,8 @@ class SaipParams:
     compensate_gravity: bool = param(True, doc="add g(q) (simulation); false on a KUKA in FRI torque mode")
     joint_limit_margin_rad: float = param(0.17, lo=0.0, hi=0.5,
                                           doc="distance from a position limit where the limit spring starts, rad")
-    joint_limit_stiffness_nm_per_rad: float = param(100.0, lo=0.0, hi=2000.0, doc="limit spring, N m/rad")
+    joint_limit_frequency_hz: float = param(8.0, lo=0.0, hi=20.0,
+                                            doc="limit spring stiffness as M_nn (2 pi f)^2, Hz")
 
     def validate(self) -> None:
         if len(self.joint_damping_nms_per_rad) != 7:
@@ -142,10 +143,11 @@ class SaipController:
         self.energy_delivered = np.zeros(7)
         self.energy_received = np.zeros(7)
 
-    def _limit_spring(self, q: np.ndarray) -> np.ndarray:
-        p = self.params
+    def _limit_spring(self, q: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """Torque of the joint-limit springs: stiffness M_nn (2 pi f)^2, so each joint's limit mode has the
+        same frequency f (well below the control rate) whatever its inertia."""
         excess = np.minimum(q - self._limit_lo, 0.0) + np.maximum(q - self._limit_hi, 0.0)
-        return -p.joint_limit_stiffness_nm_per_rad * excess
+        return -np.diag(M) * (2 * np.pi * self.params.joint_limit_frequency_hz) ** 2 * excess
 
     def step(self, q: np.ndarray, base_T_desired: np.ndarray, time_s: float = 0.0) -> np.ndarray:
         """Joint torques (7,) N m to hold for the next period, from measured q (7,) rad and the desired
@@ -179,8 +181,8 @@ class SaipController:
         if p.power_limit and spring_power - damping_power > p.max_power_w and damping_power > 0.0:
             beta = (spring_power - p.max_power_w) / damping_power
         motion_power = spring_power - beta * damping_power
-        tau_c = tau_spring - beta * self.damping * dq + dyn.coriolis + self._limit_spring(q)
-        tau_tank = self._through_tanks(tau_c, dq, dt) if p.tanks else tau_c
+        tau_c = tau_spring - beta * self.damping * dq + dyn.coriolis + self._limit_spring(q, dyn.M)
+        tau_tank = self._through_tanks(tau_c, dq) if p.tanks else tau_c
         gravity = dyn.gravity if p.compensate_gravity else np.zeros(7)
         tau = np.minimum(np.maximum(tau_tank + gravity, -self.model.tau_max), self.model.tau_max)
         self._tau_tank = tau - gravity
@@ -191,13 +193,11 @@ class SaipController:
             velocity=dq, base_T_probe=dyn.base_T_probe, spring_wrench=lam * W)
         return tau
 
-    def _through_tanks(self, tau_c: np.ndarray, dq: np.ndarray, dt: float) -> np.ndarray:
-        """tau_o = -u s (eqs. 13-14) and the discrete-time drain guard."""
+    def _through_tanks(self, tau_c: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """tau_o = -u s (eqs. 13-14), bounded so that one period at the velocity limit (or at twice the
+        current speed, if faster) cannot overdraw the tank."""
         H = np.maximum(self.tank_energy, 0.0)
         eps = self.params.tank_threshold_j
         tau_o = np.where(H > eps, tau_c, tau_c * H / eps)
-        drain = tau_o * dq * dt
-        too_much = drain > 0.5 * H
-        if too_much.any():
-            tau_o = np.where(too_much, tau_o * 0.5 * H / np.where(too_much, drain, 1.0), tau_o)
-        return tau_o
+        bound = H / (np.maximum(self.model.dq_max, 2.0 * np.abs(dq)) * self.params.control_period_s)
+        return np.minimum(np.maximum(tau_o, -bound), bound)

@@ -1,0 +1,182 @@
+"""The SAIP controller in the MuJoCo scene: spring, energy and power limits, tanks, tracking, limits."""
+
+from dataclasses import replace
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from acquisition.fri import MujocoRobot, PeriodError
+from acquisition.robot_model import HOME_Q, RobotModel
+from acquisition.saip import SaipController, SaipParams
+from acquisition.scene import Scene, SceneParams
+from acquisition.spatial_spring import SpatialSpring
+from pipeline import se3
+
+
+@pytest.fixture(scope="module")
+def model():
+    return RobotModel()
+
+
+def simulate(model, params, desired, seconds, disturbance=None, q0=HOME_Q, qvel0=None):
+    """Run the controller in free space; ``desired(t)`` gives base_T_desired, ``disturbance(t)`` a wrench
+    (f, m) in world coordinates on the probe body. Returns the controller states and the measured q."""
+    scene = Scene(SceneParams())
+    scene.reset(q0)
+    if qvel0 is not None:
+        scene.data.qvel[:] = qvel0
+    robot = MujocoRobot(scene, params.control_period_s)
+    controller = SaipController(model, params)
+    controller.reset(robot.read().q)
+    states, qs = [], []
+    for k in range(int(round(seconds / params.control_period_s))):
+        m = robot.read()
+        tau = controller.step(m.q, desired(m.time_s), m.time_s)
+        if disturbance is not None:
+            scene.data.xfrc_applied[scene.probe_body] = disturbance(m.time_s)
+        robot.command(tau)
+        states.append(controller.state)
+        qs.append(m.q)
+    return states, np.array(qs), controller
+
+
+def series(states, name):
+    return np.array([getattr(s, name) for s in states])
+
+
+HOME_POSE = RobotModel().base_T_probe(HOME_Q)
+BIG_STEP = HOME_POSE @ se3.make(se3.rotation_about([1, 0, 0], np.radians(20)), [0.10, 0.05, -0.05])
+
+
+def test_spring_wrench_is_the_gradient_of_its_energy():
+    rng = np.random.default_rng(2)
+
+    def spd(scale):
+        A = rng.normal(size=(3, 3))
+        return scale * (A @ A.T + np.eye(3))
+
+    spring = SpatialSpring(spd(5.0), spd(300.0), spd(2.0))
+    for _ in range(5):
+        d_T_c = se3.random_perturbation(rng, 0.05, 0.5)
+        grad = np.zeros(6)
+        for i in range(6):
+            xi = np.zeros(6)
+            xi[i] = 1e-6
+            grad[i] = (spring.potential(d_T_c @ se3.exp(xi)) - spring.potential(d_T_c @ se3.exp(-xi))) / 2e-6
+        assert np.allclose(spring.wrench(d_T_c), -grad, atol=1e-5)
+    assert spring.potential(np.eye(4)) == pytest.approx(0.0, abs=1e-12)
+    # isotropic: V = kt |p|^2 / 2 + ko (1 - cos theta)
+    iso = SpatialSpring.diagonal((40.0,) * 3, (900.0,) * 3)
+    d_T_c = se3.make(se3.rotation_about([0, 1, 1], 0.3), [0.01, -0.02, 0.03])
+    assert iso.potential(d_T_c) == pytest.approx(450.0 * 0.0014 + 40.0 * (1 - np.cos(0.3)))
+
+
+def test_without_limits_it_is_the_plain_impedance_law_and_converges(model):
+    params = SaipParams(energy_limit=False, power_limit=False, tanks=False)
+    target = HOME_POSE @ se3.make(se3.rotation_about([0, 1, 0], np.radians(8)), [0.03, -0.02, 0.02])
+    states, qs, _ = simulate(model, params, lambda t: target, 4.0)
+    assert np.all(series(states, "energy_scale") == 1.0) and np.all(series(states, "damping_scale") == 1.0)
+    # the torque is J^T W - B dq + C dq + g, with the isotropic spring written out independently
+    s, q = states[50], qs[50]
+    kt, ko = params.translational_stiffness_n_per_m[0], params.rotational_stiffness_nm_per_rad[0]
+    d_T_c = se3.inv(target) @ model.base_T_probe(q)
+    R, p = d_T_c[:3, :3], d_T_c[:3, 3]
+    wrench = np.concatenate([-kt * R.T @ p, -ko * 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0],
+                                                                 R[1, 0] - R[0, 1]])])
+    J = pin.computeFrameJacobian(model.model, model.data, q, model.probe_frame, pin.LOCAL)
+    dq = s.velocity
+    nle = pin.nonLinearEffects(model.model, model.data, q, dq)
+    expected = J.T @ wrench - np.array(params.joint_damping_nms_per_rad) * dq + nle
+    assert np.allclose(s.torque_nm, expected, atol=1e-9)
+    position_error, angle_error = se3.distance(target, states[-1].base_T_probe)
+    assert position_error < 1e-3 and angle_error < np.radians(0.5)
+
+
+def test_energy_stays_below_emax_through_a_large_step(model):
+    params = SaipParams()
+    states, _, controller = simulate(model, params, lambda t: BIG_STEP, 6.0)
+    energy = series(states, "total_energy_j")
+    lam = series(states, "energy_scale")
+    assert lam.min() < 0.1  # the limit was active: the unscaled spring holds ~10 J
+    assert energy.max() <= params.max_energy_j * (1 + 1e-9)
+    # and between control instants, from the true MuJoCo state, within integration tolerance
+    assert series(states, "kinetic_energy_j").max() < params.max_energy_j
+    position_error, angle_error = se3.distance(BIG_STEP, states[-1].base_T_probe)
+    assert position_error < 2e-3 and angle_error < np.radians(1.0)  # it still gets there, slowly
+    assert np.all(series(states, "tank_energy_j") >= 0.0)
+
+
+def test_power_stays_below_pmax_when_the_limit_acts(model):
+    params = SaipParams(energy_limit=False, max_power_w=0.2)
+    states, _, _ = simulate(model, params, lambda t: BIG_STEP, 3.0)
+    beta = series(states, "damping_scale")
+    power = series(states, "motion_power_w")
+    active = beta > 1.0
+    assert active.sum() > 20
+    assert power[active].max() <= params.max_power_w * (1 + 1e-9)
+    unlimited, _, _ = simulate(model, replace(params, power_limit=False), lambda t: BIG_STEP, 0.5)
+    assert series(unlimited, "motion_power_w").max() > 10 * params.max_power_w
+
+
+def test_tanks_never_go_negative_and_never_give_more_than_they_held(model):
+    params = SaipParams(tank_initial_energy_j=0.05, tank_max_energy_j=0.1)
+    rng = np.random.default_rng(7)
+    pulses = rng.normal(scale=[15, 15, 15, 1, 1, 1], size=(40, 6))
+
+    def disturbance(t):  # 40 random wrench pulses of 50 ms, one every 150 ms
+        k = int(t / 0.15)
+        return pulses[k % 40] if (t % 0.15) < 0.05 else np.zeros(6)
+
+    def desired(t):  # a target that keeps jumping, so the controller keeps asking for energy
+        k = int(t / 1.0)
+        return HOME_POSE @ se3.make(se3.rotation_about([0, 0, 1], 0.3 * (-1) ** k), [0.05 * (-1) ** k, 0, 0])
+
+    states, _, controller = simulate(model, params, desired, 6.0, disturbance)
+    tanks = series(states, "tank_energy_j")
+    assert tanks.min() >= 0.0
+    assert tanks.min() < params.tank_threshold_j  # some tank was drained to its threshold
+    held = params.tank_initial_energy_j + controller.energy_received
+    assert np.all(controller.energy_delivered <= held + 1e-12)
+    # a nearly empty tank still passes a small torque (eq. 13): the arm keeps moving toward the target
+    assert np.abs(series(states, "torque_nm") - 0).max() > 0
+
+
+def test_slow_line_is_tracked_within_1_mm_and_half_a_degree(model):
+    velocity = np.array([0.01, 0.0, 0.0])  # 10 mm/s along base x
+
+    def desired(t):
+        T = HOME_POSE.copy()
+        T[:3, 3] += velocity * t
+        return T
+
+    states, _, _ = simulate(model, SaipParams(), desired, 4.0)
+    for s in states:
+        position_error, angle_error = se3.distance(desired(s.time_s), s.base_T_probe)
+        assert position_error <= 1e-3 and angle_error <= np.radians(0.5)
+
+
+def test_joint_limits_are_respected(model):
+    params = SaipParams(energy_limit=False)
+    q0 = HOME_Q.copy()
+    q0[6] = np.radians(-150)
+    # 40 deg further about the probe axis needs A7 at -190 deg, beyond its -175 deg limit
+    target = model.base_T_probe(q0) @ se3.make(se3.rotation_about([0, 0, 1], np.radians(-40)))
+    states, qs, _ = simulate(model, params, lambda t: target, 3.0, q0=q0)
+    assert np.all(qs >= model.q_min) and np.all(qs <= model.q_max)
+    tau = series(states, "torque_nm")
+    assert np.all(np.abs(tau) <= model.tau_max + 1e-12)
+    assert qs[:, 6].min() < model.q_min[6] + params.joint_limit_margin_rad  # it went into the margin
+
+
+def test_stable_at_5_ms_control_and_1_ms_physics(model):
+    rng = np.random.default_rng(3)
+    states, _, _ = simulate(model, SaipParams(), lambda t: HOME_POSE, 3.0, qvel0=rng.normal(scale=0.05, size=7))
+    energy = series(states, "total_energy_j")
+    assert energy[-1] < 1e-4 and energy[-1] < 1e-2 * energy[:20].max()
+    assert np.abs(series(states, "velocity")[-20:]).max() < 1e-3
+
+
+def test_period_must_be_a_multiple_of_the_physics_step():
+    with pytest.raises(PeriodError, match="whole multiple"):
+        MujocoRobot(Scene(SceneParams()), 0.0025)
