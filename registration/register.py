@@ -42,6 +42,10 @@ class RegisterParams:
     correct_indentation: bool = param(True, doc="shift contact points back by the measured indentation")
     min_points: int = param(50, lo=6, hi=10**7, doc="fewer contact points than this is under-constrained")
     min_eigenvalue: float = param(5e-4, lo=0.0, hi=1.0, doc="normalised Hessian eigenvalue below which a direction is free")
+    max_correction_m: float = param(0.1, lo=0.0, hi=10.0,
+                                    doc="a correction of the assumed pose beyond this translation is implausible, m")
+    max_correction_deg: float = param(45.0, lo=0.0, hi=180.0,
+                                      doc="a correction beyond this rotation is implausible (e.g. a symmetric skin flipped), deg")
     success_translation_m: float = param(0.0005, lo=0.0, hi=0.1, doc="success: pose translation error below, m")
     success_rotation_deg: float = param(0.5, lo=0.0, hi=90.0, doc="success: pose rotation error below, deg")
     success_tre_m: float = param(0.001, lo=0.0, hi=0.1, doc="success: lesion TRE below, m")
@@ -54,17 +58,28 @@ class RegisterParams:
 class Registration:
     """mri_T_base (4, 4): the result (phantom = MRI coordinates); icp: the unrestricted ICP result;
     observability: at the ICP estimate; contacts: the (thinned) contact points used;
-    assumed_mri_T_base: the start, or None."""
+    assumed_mri_T_base: the start, or None; implausible: why the correction of the assumed pose is
+    not believable (empty when it is)."""
 
     mri_T_base: np.ndarray
     icp: rigid.RigidResult
     observability: observability.Observability
     contacts: ContactPoints
     assumed_mri_T_base: np.ndarray | None
+    implausible: str = ""
 
     @property
     def status(self) -> str:
-        return "registered" if self.observability.constrained else "under-constrained"
+        if not self.observability.constrained:
+            return "under-constrained"
+        return "implausible" if self.implausible else "registered"
+
+    @property
+    def correction(self) -> dict | None:
+        """How far the result moved the assumed phantom pose (translation mm, rotation deg), or None."""
+        if self.assumed_mri_T_base is None:
+            return None
+        return metrics.pose_error(self.mri_T_base, se3.inv(self.assumed_mri_T_base))
 
 
 def thin(contacts: ContactPoints, voxel_m: float) -> ContactPoints:
@@ -98,7 +113,15 @@ def register_contacts(contacts: ContactPoints, target: SkinTarget, assumed_mri_T
     if not obs.constrained and assumed_mri_T_base is not None:
         result = (np.asarray(assumed_mri_T_base, float) if obs.n_points < params.min_points
                   else observability.restrict_update(icp.mri_T_base, assumed_mri_T_base, obs))
-    return Registration(result, icp, obs, contacts, assumed_mri_T_base)
+    reg = Registration(result, icp, obs, contacts, assumed_mri_T_base)
+    c = reg.correction
+    if c is not None and (c["translation_mm"] > 1e3 * params.max_correction_m or c["rotation_deg"] > params.max_correction_deg):
+        reg = Registration(result, icp, obs, contacts, assumed_mri_T_base,
+                           f"the registration moved the assumed pose by {c['translation_mm']:.1f} mm and "
+                           f"{c['rotation_deg']:.1f} deg, beyond the plausible {1e3 * params.max_correction_m:.0f} mm / "
+                           f"{params.max_correction_deg:.0f} deg (a symmetric skin can fit turned over); check the "
+                           f"assumed base_T_phantom or raise [register] max_correction_*")
+    return reg
 
 
 def register_scan(scan: Scan, target: SkinTarget, assumed_mri_T_base: np.ndarray | None,
@@ -115,6 +138,7 @@ def evaluate(registration: Registration, target: SkinTarget, true_base_T_phantom
     listed under ``unavailable`` with the reason."""
     reg = registration
     out = {"status": reg.status, "mri_T_base": reg.mri_T_base.tolist(), "start": reg.icp.start,
+           "implausible": reg.implausible, "correction": reg.correction,
            "icp": {"fitness": reg.icp.fitness, "inlier_rmse_mm": 1e3 * reg.icp.inlier_rmse_m,
                    "correspondence_mm": 1e3 * reg.icp.correspondence_m},
            "contact_points": {"n": len(reg.contacts), "indentation": reg.contacts.indentation_source,

@@ -17,6 +17,7 @@ import numpy as np  # noqa: E402
 import rerun as rr  # noqa: E402
 
 from pipeline import se3  # noqa: E402
+from pipeline.errors import InputError  # noqa: E402
 from registration.register import Registration  # noqa: E402
 from registration.skin_target import SkinTarget  # noqa: E402
 
@@ -32,6 +33,25 @@ def write_json(path: Path, evaluation: dict, inputs: dict) -> Path:
     tmp.write_text(json.dumps(doc, indent=2, default=_plain) + "\n")
     tmp.replace(path)
     return path
+
+
+def read_registered_pose(path: str | Path) -> np.ndarray:
+    """The registered phantom pose base_T_phantom = inv(mri_T_base) from ``registration.json``, e.g. to
+    re-plan with it. An under-constrained result is usable (its free directions are the assumed pose's);
+    an implausible one is refused."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path} does not exist; run `rbus register` first")
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path} is not JSON ({exc}); rerun `rbus register`") from exc
+    if doc.get("schema") != SCHEMA:
+        raise InputError(f"{path} is not a {SCHEMA} file (schema {doc.get('schema')!r})")
+    if doc.get("status") == "implausible":
+        raise InputError(f"{path}: the registration is implausible ({doc.get('implausible')}); not using it")
+    mri_T_base = se3.check_rigid(np.array(doc["mri_T_base"], float), f"{path}: mri_T_base")
+    return se3.inv(mri_T_base)
 
 
 def _plain(value):
@@ -107,7 +127,9 @@ def write_markdown(path: Path, evaluation: dict, figures: dict[str, Path], input
     e = evaluation
     lines = ["# Registration report", "", f"Status: **{e['status']}** (start: {e['start']})", ""]
     obs = e["observability"]
-    if e["status"] != "registered":
+    if e["implausible"]:
+        lines += [f"**Implausible result**: {e['implausible']}.", ""]
+    if e["status"] == "under-constrained":
         lines += [f"**The contact points do not fix all six degrees of freedom**: {obs['reason']}.", "",
                   "Free directions (kept at the assumed pose):", ""]
         lines += [f"- {d['description']} (eigenvalue {d['eigenvalue']:.2e})" for d in obs["free_directions"]] or ["- (none: too few points)"]
@@ -117,6 +139,8 @@ def write_markdown(path: Path, evaluation: dict, figures: dict[str, Path], input
               f"{e['contact_points']['indentation']}, coupled lines {100 * e['contact_points']['coupled_fraction']:.0f}%)",
               f"- ICP fitness {e['icp']['fitness']:.4f}, inlier RMSE {e['icp']['inlier_rmse_mm']:.3f} mm "
               f"(open3d, to the sampled skin, at {e['icp']['correspondence_mm']:.1f} mm)",
+              *([f"- correction of the assumed pose: {e['correction']['translation_mm']:.2f} mm, "
+                 f"{e['correction']['rotation_deg']:.2f} deg"] if e["correction"] else []),
               f"- Hessian eigenvalues (normalised): {', '.join(f'{v:.2e}' for v in obs['eigenvalues'])}; "
               f"condition number {obs['condition_number']:.3g}", ""]
     if "surface_distance_after" in e:

@@ -16,6 +16,7 @@ from acquisition.planning import PlanParams
 from pipeline.stages.plan import make_plan
 from pipeline.store.plan import write_plan
 from registration.register import ASSUMED_POSE_ATTR
+from registration.report import read_registered_pose
 from registration.synthetic_scan import SyntheticScanParams, default_case, write_scan
 
 SMALL = SyntheticScanParams(frame_spacing_m=0.004, line_spacing_m=0.012, tracking_noise_m=0.0001)  # few frames: less noise
@@ -66,6 +67,7 @@ def test_register_end_to_end(files):
     for name in doc["figures"].values():
         assert (root / "out" / name).stat().st_size > 10_000
     assert (root / "out" / "run.rrd").stat().st_size > 0
+    np.testing.assert_allclose(read_registered_pose(out), se3.inv(mri_T_base), atol=1e-12)
 
 
 def test_without_simulation_truth_the_report_says_what_it_cannot_give(files):

@@ -163,3 +163,28 @@ def test_surface_distances_on_a_sphere():
     chord = 0.05 * (1 - np.cos(np.deg2rad(1.2)))          # facets lie inside the sphere by at most this
     assert out["mean_mm"] == pytest.approx(1e3 * offsets.mean(), abs=1e3 * chord)
     assert out["max_mm"] == pytest.approx(1e3 * offsets.max(), abs=1e3 * chord)
+
+
+def test_correction_beyond_the_plausible_is_flagged(ellipsoid_case, ellipsoid_target):
+    """A fit far from the assumed pose (as a symmetric skin turned over gives) is reported implausible."""
+    truth = ellipsoid_case.true_base_T_phantom
+    assumed = truth @ se3.make(se3.rotation_about([0, 0, 1], np.deg2rad(8.0)))
+    params = dataclasses.replace(PARAMS, max_correction_deg=3.0)
+    reg = register_scan(ellipsoid_case.scan, ellipsoid_target, se3.inv(assumed), params)
+    ev = evaluate(reg, ellipsoid_target, truth, ellipsoid_case.landmarks_m, params)
+    assert reg.status == "implausible" and "8.0 deg" in reg.implausible
+    assert ev["correction"]["rotation_deg"] == pytest.approx(8.0, abs=0.5)
+    assert not ev["success"]
+
+
+def test_lines_without_a_valid_indentation_are_left_out(ellipsoid_case):
+    """The scan loop marks lines out of contact with indentation -1: such a line, if its confidence
+    says coupled, has no usable indentation and gives no contact point."""
+    frames = dict(ellipsoid_case.scan.frames)
+    marked = frames["indentation_m"].copy()
+    marked[:, :50] = -1.0
+    scan = dataclasses.replace(ellipsoid_case.scan, frames={**frames, "indentation_m": marked})
+    full = contact_points(ellipsoid_case.scan, line_stride=1)
+    kept = contact_points(scan, line_stride=1)
+    assert kept.line.min() >= 50 and 0 < len(kept) < len(full)
+    np.testing.assert_allclose(kept.points_m, full.points_m[full.line >= 50])

@@ -105,7 +105,7 @@ def run(config: RunConfig, out_dir: str | Path, *, scan_file: str | Path | None 
     if "pose_error" in evaluation:
         summary += (f", calibration error {evaluation['pose_error']['translation_mm']:.2f} mm "
                     f"{evaluation['pose_error']['rotation_deg']:.2f} deg")
-    if not registration.observability.constrained:
-        summary += f" ({registration.observability.reason})"
+    if registration.status != "registered":
+        summary += f" ({registration.implausible or registration.observability.reason})"
     say(f"{summary} -> {json_path}")
     return json_path
