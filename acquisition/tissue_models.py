@@ -14,14 +14,18 @@ Kinds:
   voxelised at ``voxel_size_m`` and everything inside is labelled ``fat``: the simulator can still image
   it (as homogeneous fat), the planner plans on the mesh.
 
-With ``cache_dir``, a built model is kept as an ``rbus.tissue/1`` file keyed by the parameters, the seed
-and (for user data) the file's contents, and read back on the next call.
+Models that take seconds to build (``breast_mri``, ``mri``) are cached as ``rbus.tissue/1`` files keyed
+by the parameters, the seed, the builders' source code and (for user data) the file's contents, in
+``cache_dir`` (default ``$RBUS_CACHE_DIR`` or ``~/.cache/rbus``; ``None`` builds every time), so the
+stages of one run build the model once.
 """
 
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -40,6 +44,8 @@ KINDS = ("paper_phantom", "breast_mri", "mesh", "mri")
 BREAST_CROP_Z_M = -0.002  # default skin crop of the synthetic breast: 2 mm below the bed-hole plane
 MAX_VOXELS = 64_000_000  # label volume of a voxelised user surface (64 MB of uint8)
 CACHE_VERSION = 1  # bump when a builder's output changes for the same parameters
+CACHED_KINDS = ("breast_mri", "mri")  # the kinds slow enough to be worth caching
+DEFAULT_CACHE_DIR = Path(os.environ.get("RBUS_CACHE_DIR", Path.home() / ".cache" / "rbus"))
 
 
 @dataclass(frozen=True)
@@ -60,19 +66,20 @@ class TissueParams:
                              f"{'mesh (STL/OBJ/PLY)' if self.kind == 'mesh' else 'MRI (NIfTI/NRRD)'} file")
 
 
-def load_tissue_model(params, seed: int | None = None, cache_dir: str | Path | None = None) -> TissueModel:
+def load_tissue_model(params, seed: int | None = None,
+                      cache_dir: str | Path | None = DEFAULT_CACHE_DIR) -> TissueModel:
     """Build (or read from ``cache_dir``) the tissue model.
 
     Parameters
     ----------
     params : TissueParams, or a RunConfig (its ``tissue`` section and ``seed`` are used).
     seed : seed of the synthetic MRI's random anatomy and noise (default: the RunConfig's, else 0).
-    cache_dir : folder for cached models; ``None`` builds every time.
+    cache_dir : folder for cached models of the slow kinds; ``None`` builds every time.
     """
     if not isinstance(params, TissueParams):
         params, seed = params.tissue, params.seed if seed is None else seed
     seed = 0 if seed is None else int(seed)
-    if cache_dir is None:
+    if cache_dir is None or params.kind not in CACHED_KINDS:
         return build_tissue_model(params, seed)
     path = Path(cache_dir) / f"tissue-{params.kind}-{cache_key(params, seed)}.h5"
     if path.is_file():
@@ -85,6 +92,8 @@ def load_tissue_model(params, seed: int | None = None, cache_dir: str | Path | N
 def cache_key(params: TissueParams, seed: int) -> str:
     """A digest of everything the model depends on (parameters, seed, user file contents)."""
     digest = hashlib.sha256(json.dumps([CACHE_VERSION, to_dict(params), seed], sort_keys=True).encode())
+    for module in (synthesize_breast_mri, extract_skin_surface, load_surface, build_tissue_model):
+        digest.update(Path(inspect.getsourcefile(module)).read_bytes())
     if params.kind in ("mesh", "mri"):
         digest.update(Path(params.path).read_bytes())
     return digest.hexdigest()[:16]

@@ -35,7 +35,7 @@ def atomic_h5(path: str | Path, kind: str, version: int) -> Iterator[h5py.File]:
     """Open ``path`` for writing a whole file of ``kind``; it is renamed into place only on success."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial")  # one per writer process
     try:
         with h5py.File(tmp, "w") as f:
             f.attrs["schema"] = schema_name(kind, version)
