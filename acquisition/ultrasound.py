@@ -3,8 +3,8 @@
 Per scan line (one per image column, along the probe's z axis from its face point):
 
 1. Coupling: the line is coupled when its face point is inside the tissue or within ``gel_gap_m`` of the
-   skin (the gap is filled with gel), and the labels hold tissue within ``gel_gap_m`` of that skin point
-   (a contact model's surface and the voxels may disagree slightly, not more). An uncoupled element
+   skin (the gap is filled with gel), and the labels hold tissue within ``gel_gap_m`` plus a voxel of
+   that skin point (a contact model's surface and the voxels may disagree slightly, not more). An uncoupled element
    shows only its in-air reverberation.
 2. Compression: the tissue column under a pressed-in face point is shortened by the indentation, the
    strain shared over the layers by their Young's moduli (:mod:`acquisition.compression`).
@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import cv2
 import numba
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
 from acquisition.compression import strain_profile
 from acquisition.probe import ProbeParams
@@ -45,6 +46,7 @@ from pipeline import se3
 from pipeline.params import param
 
 AIR, GEL, BONE = LABEL["air"], LABEL["gel"], LABEL["bone"]
+SKIN_SMOOTHING_VOXELS = 0.8  # Gaussian sigma of the smoothed skin indicator, voxels
 
 
 class UltrasoundError(ValueError):
@@ -63,7 +65,8 @@ class UltrasoundParams:
     scatterer_cell_m: float = param(50e-6, lo=5e-6, hi=1e-3, doc="scatterer grid cell side (phantom frame), m")
     backscatter_db: float = param(-36.0, lo=-100.0, hi=0.0,
                                   doc="diffuse scatter of strength-1 tissue per sample, dB re a perfect reflector")
-    noise_db: float = param(-85.0, lo=-200.0, hi=0.0, doc="electronic noise power before TGC, dB re a perfect reflector")
+    noise_db: float = param(-85.0, lo=-200.0, hi=0.0,
+                            doc="electronic noise power before TGC, dB re a perfect reflector")
     gain_db: float = param(0.0, lo=-60.0, hi=60.0, doc="overall receive gain, dB")
     tgc_db_cm_mhz: float = param(0.5, lo=0.0, hi=5.0, doc="TGC slope as one-way attenuation it undoes, dB/cm/MHz")
     dynamic_range_db: float = param(60.0, lo=10.0, hi=120.0, doc="display dynamic range mapped to 0..255, dB")
@@ -89,11 +92,11 @@ class SimulatedFrame:
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _voxel(labels, i, j, k):
-    """Label of voxel (i, j, k) (x, y, z indices); air outside the volume."""
-    if i < 0 or j < 0 or k < 0 or k >= labels.shape[0] or j >= labels.shape[1] or i >= labels.shape[2]:
+def _voxel(volume, i, j, k):
+    """Value of voxel (i, j, k) (x, y, z indices) of a (Z, Y, X) volume; 0 (air) outside it."""
+    if i < 0 or j < 0 or k < 0 or k >= volume.shape[0] or j >= volume.shape[1] or i >= volume.shape[2]:
         return AIR
-    return labels[k, j, i]
+    return volume[k, j, i]
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
@@ -105,8 +108,9 @@ def _label(labels, origin, inv_spacing, x, y, z):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _occupied(labels, origin, inv_spacing, x, y, z):
-    """Trilinear interpolation of the tissue indicator (label != air) at a phantom point."""
+def _occupied(occupancy_volume, origin, inv_spacing, x, y, z):
+    """Trilinear interpolation of the smoothed tissue indicator (uint8, 255 = tissue) at a phantom point,
+    in [0, 1]; 0 outside the volume."""
     fx = (x - origin[0]) * inv_spacing[0]
     fy = (y - origin[1]) * inv_spacing[1]
     fz = (z - origin[2]) * inv_spacing[2]
@@ -116,27 +120,28 @@ def _occupied(labels, origin, inv_spacing, x, y, z):
     for dk in range(2):
         for dj in range(2):
             for di in range(2):
-                if _voxel(labels, i0 + di, j0 + dj, k0 + dk) != AIR:
-                    total += (wx if di else 1.0 - wx) * (wy if dj else 1.0 - wy) * (wz if dk else 1.0 - wz)
-    return total
+                total += (_voxel(occupancy_volume, i0 + di, j0 + dj, k0 + dk)
+                          * (wx if di else 1.0 - wx) * (wy if dj else 1.0 - wy) * (wz if dk else 1.0 - wz))
+    return total / 255.0
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _indentation(labels, origin, inv_spacing, step_m, points, direction, max_indentation_m, max_gap_m, out):
+def _indentation(occupancy_volume, origin, inv_spacing, step_m, points, direction, max_indentation_m, max_gap_m,
+                 out):
     """Signed depth of each face point below the skin along ``direction`` (< 0: a gap; -inf: none)."""
     for c in range(points.shape[0]):
         p = points[c]
-        inside = _occupied(labels, origin, inv_spacing, p[0], p[1], p[2]) >= 0.5
+        inside = _occupied(occupancy_volume, origin, inv_spacing, p[0], p[1], p[2]) >= 0.5
         sign = -1.0 if inside else 1.0
         limit = max_indentation_m if inside else max_gap_m
         out[c] = max_indentation_m if inside else -np.inf
-        prev_t, prev_v = 0.0, _occupied(labels, origin, inv_spacing, p[0], p[1], p[2]) - 0.5
+        prev_t, prev_v = 0.0, _occupied(occupancy_volume, origin, inv_spacing, p[0], p[1], p[2]) - 0.5
         t = 0.0
         while t < limit:
             t = min(t + step_m, limit)
             s = sign * t
-            v = _occupied(labels, origin, inv_spacing, p[0] + s * direction[0], p[1] + s * direction[1],
-                          p[2] + s * direction[2]) - 0.5
+            v = _occupied(occupancy_volume, origin, inv_spacing, p[0] + s * direction[0],
+                          p[1] + s * direction[1], p[2] + s * direction[2]) - 0.5
             if (v >= 0.0) != (prev_v >= 0.0):
                 crossing = prev_t + (t - prev_t) * prev_v / (prev_v - v)
                 out[c] = crossing if inside else -crossing
@@ -164,10 +169,14 @@ def _lens_reverberation(rf, c, r_front, r_back, spacing_m, dz, two_k0):
 
 @numba.njit(cache=True, error_model="numpy")
 def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_step, amplitude, occupancy_,
-                  compliance, points, direction, indentation, gel_gap_m, dz, du, n_material, support_depth_m,
-                  max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back, rf, coupled, stress,
-                  lab_u, comp_u, strain, zd):
-    """Complex reflectivity (rf: (N, C, 2) real and imaginary parts) of every scan line, before the PSF."""
+                  compliance, points, direction, indentation, gel_gap_m, tolerance_m, dz, n_material,
+                  support_depth_m, max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back,
+                  rf, coupled, stress, lab_u, comp_u, strain, zd):
+    """Complex reflectivity (rf: (N, C, 2) real and imaginary parts) of every scan line, before the PSF.
+
+    The material column and the display are sampled at the same step ``dz`` (m).
+    """
+    du = dz
     n_display = rf.shape[0]
     for c in range(points.shape[0]):
         ind = indentation[c]
@@ -190,7 +199,7 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
             lab = _label(labels, origin, inv_spacing, p[0] + t * direction[0], p[1] + t * direction[1],
                          p[2] + t * direction[2])
             if lab == AIR:
-                if first_tissue < 0 and k * du <= gel_gap_m:
+                if first_tissue < 0 and k * du <= tolerance_m:
                     lab = GEL  # a thin gap between the face and the voxelised skin: gel
                 elif first_tissue >= 0 and n_support == n_u:
                     n_support = k  # the beam leaves the tissue: its far side is the support
@@ -199,14 +208,14 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
                     first_tissue = k
                     if delta > 0.0:  # pressed in: the voxelised skin starts at the face, not below it
                         for kk in range(k):
-                            if kk * du <= gel_gap_m:
+                            if kk * du <= tolerance_m:
                                 lab_u[kk] = lab
                                 comp_u[kk] = compliance[lab]
                 if lab == BONE and n_support == n_u:
                     n_support = k
             lab_u[k] = lab
             comp_u[k] = compliance[lab]
-        if first_tissue < 0 or first_tissue * du > gel_gap_m:
+        if first_tissue < 0 or first_tissue * du > tolerance_m:
             # The contact model presses the face in, but the labels hold air under it: no coupling.
             coupled[c] = False
             _lens_reverberation(rf, c, r_air, lens_back, lens_spacing_m, dz, two_k0)
@@ -282,6 +291,16 @@ class UltrasoundSimulator:
         self.labels = np.ascontiguousarray(tissue.labels)
         self.origin = np.asarray(tissue.origin_m, np.float64)
         self.inv_spacing = 1.0 / np.asarray(tissue.spacing_m, np.float64)
+        # The skin for geometric indentation: the tissue indicator smoothed over about a voxel, so its
+        # 0.5 level is a smooth surface instead of the voxel staircase (exact for a plane).
+        # Padded with air so that tissue touching the volume's border is smoothed against air too.
+        pad = int(math.ceil(3.0 * SKIN_SMOOTHING_VOXELS))
+        tissue_indicator = gaussian_filter(np.pad((self.labels != AIR).astype(np.float32), pad),
+                                           SKIN_SMOOTHING_VOXELS, mode="constant")
+        self.occupancy_volume = np.rint(tissue_indicator * 255.0).astype(np.uint8)
+        self.occupancy_origin = self.origin - pad * np.asarray(tissue.spacing_m, np.float64)
+        # How far below a contact model's skin point the voxelised tissue may start and still couple.
+        self.surface_tolerance_m = p.gel_gap_m + float(np.max(tissue.spacing_m))
         self.surface_step_m = 0.5 * float(np.min(tissue.spacing_m))
         _, dz_row = self.probe.pixel_spacing_m
         self.dz = dz_row / p.oversampling
@@ -300,7 +319,8 @@ class UltrasoundSimulator:
         self.lens_spacing_m = p.lens_thickness_m * c0 / p.lens_speed_m_s
         # Longest material column: the deeper of support and imaged depth (15 % for fast tissue), plus the
         # largest indentation (capped at the support depth).
-        self.n_material = int((max(p.support_depth_m, 1.15 * self.probe.depth_m) + p.support_depth_m) / self.dz) + 2
+        longest_m = max(p.support_depth_m, 1.15 * self.probe.depth_m) + p.support_depth_m
+        self.n_material = int(longest_m / self.dz) + 2
         self.axial_re, self.axial_im = self._axial_pulse()
         self.lateral = self._lateral_beam()
         rows_z = self.probe.row_z_m()
@@ -347,8 +367,8 @@ class UltrasoundSimulator:
         """
         points, direction = self._lines(base_T_phantom, base_T_probe)
         out = np.empty(len(points))
-        _indentation(self.labels, self.origin, self.inv_spacing, self.surface_step_m, points, direction,
-                     self.params.support_depth_m, float(max_gap_m), out)
+        _indentation(self.occupancy_volume, self.occupancy_origin, self.inv_spacing, self.surface_step_m, points,
+                     direction, self.params.support_depth_m, float(max_gap_m), out)
         return out
 
     def frame(self, base_T_phantom: np.ndarray, base_T_probe: np.ndarray, rng: np.random.Generator,
@@ -368,9 +388,9 @@ class UltrasoundSimulator:
         columns = self.probe.columns
         if indentation_m is None:
             indentation_m = np.empty(columns)
-            _indentation(self.labels, self.origin, self.inv_spacing, self.surface_step_m, points, direction,
-                         self.params.support_depth_m, 2.0 * self.params.gel_gap_m + self.surface_step_m,
-                         indentation_m)
+            search_m = 2.0 * self.params.gel_gap_m + self.surface_step_m
+            _indentation(self.occupancy_volume, self.occupancy_origin, self.inv_spacing, self.surface_step_m,
+                         points, direction, self.params.support_depth_m, search_m, indentation_m)
         else:
             indentation_m = np.asarray(indentation_m, np.float64)
             if indentation_m.shape != (columns,) or np.any(np.isnan(indentation_m)):
@@ -383,9 +403,9 @@ class UltrasoundSimulator:
         stress = np.zeros(columns)
         _reflectivity(self.labels, self.origin, self.inv_spacing, self.speed, self.impedance,
                       self.attenuation_step, self.amplitude, self.occupancy, self.compliance, points, direction,
-                      indentation_m, p.gel_gap_m, self.dz, self.dz, self.n_material, p.support_depth_m,
-                      p.max_strain, 1.0 / p.scatterer_cell_m, self.speckle_seed, p.assumed_speed_m_s,
-                      self.two_k0, p.lens_impedance_mrayl, self.lens_spacing_m, p.lens_back_reflection,
+                      indentation_m, p.gel_gap_m, self.surface_tolerance_m, self.dz, self.n_material,
+                      p.support_depth_m, p.max_strain, 1.0 / p.scatterer_cell_m, self.speckle_seed,
+                      p.assumed_speed_m_s, self.two_k0, p.lens_impedance_mrayl, self.lens_spacing_m, p.lens_back_reflection,
                       rf, coupled, stress, *self._scratch)
         image = self.display(self.envelope(rf), rng)
         return SimulatedFrame(image=image, coupled=coupled, indentation_m=indentation_m, stress_pa=stress)

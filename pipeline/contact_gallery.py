@@ -56,8 +56,10 @@ def paper_phantom_cases(base_T_phantom: np.ndarray, params: PaperPhantomParams |
     return [
         ("full", "full contact, pressed in 1.5 mm", pose(0.0, skin_z + 0.0015)),
         ("pressed", "full contact, pressed in 6 mm (compression)", pose(0.0, skin_z + 0.006)),
-        ("tilted_minus_x", f"tilted {tilt:.0f} deg: -x end pressed 2 mm, +x end lifted", pose(0.0, skin_z + 0.002 - lift, tilt)),
-        ("tilted_plus_x", f"tilted -{tilt:.0f} deg: +x end pressed 2 mm, -x end lifted", pose(0.0, skin_z + 0.002 - lift, -tilt)),
+        ("tilted_minus_x", f"tilted {tilt:.0f} deg: -x end pressed 2 mm, +x end lifted",
+         pose(0.0, skin_z + 0.002 - lift, tilt)),
+        ("tilted_plus_x", f"tilted -{tilt:.0f} deg: +x end pressed 2 mm, -x end lifted",
+         pose(0.0, skin_z + 0.002 - lift, -tilt)),
         ("edge", "40 % of the aperture over the block's edge, in air", pose(edge_x, skin_z + 0.0015)),
         ("none", "lifted 5 mm clear of the skin: no contact", pose(0.0, skin_z - 0.005)),
     ]

@@ -40,7 +40,8 @@ def test_attenuation_units():
 
 def test_breast_stiffness_order_follows_krouskop():
     props = default_tissue_properties()
-    assert props["fat"].youngs_modulus_pa < props["fibroglandular"].youngs_modulus_pa < props["lesion"].youngs_modulus_pa
+    modulus = {name: props[name].youngs_modulus_pa for name in ("fat", "fibroglandular", "lesion")}
+    assert modulus["fat"] < modulus["fibroglandular"] < modulus["lesion"]
 
 
 def _table_without(tmp_path, drop: str, replace: tuple[str, str] | None = None):

@@ -106,7 +106,8 @@ def test_speckle_is_stable_and_electronic_noise_is_not(fat_block):
     assert not np.array_equal(a, b)                      # electronic noise changes frame to frame
     assert correlation(a, b) > 0.9                       # the tissue speckle does not
     other_field = UltrasoundSimulator(fat_block.tissue, PROBE, speckle_seed=8)
-    assert abs(correlation(a[rows_between(0.005, 0.03)], image(other_field, pose, seed=1)[rows_between(0.005, 0.03)])) < 0.2
+    fat = rows_between(0.005, 0.03)
+    assert abs(correlation(a[fat], image(other_field, pose, seed=1)[fat])) < 0.2   # another speckle seed
 
 
 def test_speckle_is_fixed_in_tissue_coordinates(fat_block):
@@ -187,7 +188,8 @@ def test_bone_shadow_without_confidence(inclusion_block):
     assert img[below][:, shadow].mean() < 0.5 * img[above][:, shadow].mean()
     # The cyst (anechoic, low attenuation) is dark inside and brightens what lies below it.
     cyst, beside = columns_between(0.009, 0.011), columns_between(-0.004, 0.002)
-    assert img[rows_between(0.0185, 0.0215)][:, cyst].mean() < 0.3 * img[rows_between(0.0185, 0.0215)][:, beside].mean()
+    centre = rows_between(0.0185, 0.0215)
+    assert img[centre][:, cyst].mean() < 0.3 * img[centre][:, beside].mean()
     assert img[below][:, cyst].mean() > img[below][:, beside].mean()
 
 

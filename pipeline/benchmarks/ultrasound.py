@@ -51,7 +51,8 @@ def _reference_line(sim: UltrasoundSimulator, point: np.ndarray, direction: np.n
     z = (np.arange(n_display) + 0.5) * dz
 
     def reverberation(front: int) -> None:
-        r_front = abs(sim.impedance[front] - p.lens_impedance_mrayl) / (sim.impedance[front] + p.lens_impedance_mrayl)
+        lens = p.lens_impedance_mrayl
+        r_front = abs(sim.impedance[front] - lens) / (sim.impedance[front] + lens)
         m = np.arange(1, int(n_display * dz / sim.lens_spacing_m) + 2)
         depth = m * sim.lens_spacing_m
         amplitude = r_front * (r_front * p.lens_back_reflection) ** (m - 1)
@@ -68,11 +69,11 @@ def _reference_line(sim: UltrasoundSimulator, point: np.ndarray, direction: np.n
     labels = sim.tissue.label_at(point + np.outer(-ind + u + 0.5 * dz, direction))
     tissue = np.flatnonzero(labels != AIR)
     first = tissue[0] if len(tissue) else n_u
-    if first * dz > p.gel_gap_m:  # air under a face the contact model calls pressed in
+    if first * dz > sim.surface_tolerance_m:  # air under a face the contact model calls pressed in
         reverberation(AIR)
         return
     lead = np.arange(n_u) < first
-    labels[lead & (u <= p.gel_gap_m)] = labels[first] if (delta > 0 and first < n_u) else GEL
+    labels[lead & (u <= sim.surface_tolerance_m)] = labels[first] if (delta > 0 and first < n_u) else GEL
     beyond = np.flatnonzero(((labels == AIR) & ~lead) | (labels == BONE))
     support = min(beyond[0] if len(beyond) else n_u, int(p.support_depth_m / dz) + 1, n_u)
     strain = np.zeros(n_u)
