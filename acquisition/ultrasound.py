@@ -4,8 +4,9 @@ Per scan line (one per image column, along the probe's z axis from its face poin
 
 1. Coupling: the line is coupled when its face point is inside the tissue or within ``gel_gap_m`` of the
    skin (the gap is filled with gel), and the labels hold tissue within ``gel_gap_m`` plus a voxel of
-   that skin point (a contact model's surface and the voxels may disagree slightly, not more). An uncoupled element
-   shows only its in-air reverberation.
+   that skin point (a contact model's surface and the voxels may disagree slightly, not more). An
+   uncoupled element shows only its in-air reverberation. Without a contact model, the indentation
+   comes from geometry: the 0.5 level of the tissue indicator smoothed over a voxel.
 2. Compression: the tissue column under a pressed-in face point is shortened by the indentation, the
    strain shared over the layers by their Young's moduli (:mod:`acquisition.compression`).
 3. Sampling: the material column is sampled in the phantom frame (nearest-voxel labels) and mapped to
@@ -216,7 +217,7 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
             lab_u[k] = lab
             comp_u[k] = compliance[lab]
         if first_tissue < 0 or first_tissue * du > tolerance_m:
-            # The contact model presses the face in, but the labels hold air under it: no coupling.
+            # No tissue near the skin point (the contact model's surface and the labels disagree): air.
             coupled[c] = False
             _lens_reverberation(rf, c, r_air, lens_back, lens_spacing_m, dz, two_k0)
             continue
