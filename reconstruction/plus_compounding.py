@@ -21,7 +21,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from reconstruction.compounding import INTERPOLATIONS, LATEST, MAXIMUM, MEAN, MODES, NEAREST
+from reconstruction.compounding import INTERPOLATIONS, MAXIMUM, MEAN, MODES, NEAREST
 
 ONE = 1 << 14          # fixed-point 1.0
 HALF = 1 << 13

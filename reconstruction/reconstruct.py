@@ -119,7 +119,7 @@ def reconstruct(frames: TrackedFrames, settings: Settings, max_memory_gb: float 
     if settings.origin_m is not None and settings.extent is not None:
         grid = grid_from_extent(settings.origin_m, settings.spacing_m, settings.extent)
     else:
-        grid = grid_from_frames(frames.base_T_pixel, ok, image_shape, settings.spacing_m,
+        grid = grid_from_frames(frames.base_T_pixel, frames.frame_ok, image_shape, settings.spacing_m,
                                 settings.clip_origin, settings.clip_size)
     check_memory(grid, max_memory_gb * 2**30)
     mask = pixel_mask(image_shape, settings.clip_origin, settings.clip_size, **settings.fan)

@@ -16,9 +16,9 @@ import numpy as np
 
 from pipeline.errors import InputError
 
-# Bytes per voxel while reconstructing: float64 value and weight accumulators, then float32 data and
-# weight and a uint8 mask for the output.
-BYTES_PER_VOXEL = 8 + 8 + 4 + 4 + 1
+# Bytes per voxel while reconstructing: the float64 (value, weight) accumulator, float32 data and weight
+# and the hit mask, then hole filling's float32 input and output copies and three bool masks.
+BYTES_PER_VOXEL = 16 + 4 + 4 + 1 + 4 + 4 + 3
 
 
 class VolumeTooLargeError(InputError):

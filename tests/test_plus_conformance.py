@@ -15,11 +15,10 @@ from pipeline.cli import main
 from pipeline.store.volume import read_volume
 from reconstruction.export import read_volume_image
 
-CASES = {
-    "NN_LATE": ("Config_VolumeReconstruction_SonixRP_TRUS_D70mm_NN_LATE.xml", "VolumeReconstructorTestNNLATEvolumeRef.mha"),
-    "LN_MAXI": ("Config_VolumeReconstruction_SpinePhantom_LN_MAXI.xml", "VolumeReconstructorTestLNMAXIvolumeRef.mha"),
-    "NN_MEAN": ("Config_VolumeReconstruction_SpinePhantom_NN_MEAN.xml", "VolumeReconstructorTestNNMEANvolumeRef.mha"),
-    "LN_MEAN": ("Config_VolumeReconstruction_SonixRP_TRUS_D70mm_LN_MEAN.xml", "VolumeReconstructorTestLNMEANvolumeRef.mha"),
+CASES = {  # name -> (config, reference volume)
+    case: (f"Config_VolumeReconstruction_{config}.xml", f"VolumeReconstructorTest{case.replace('_', '')}volumeRef.mha")
+    for case, config in (("NN_LATE", "SonixRP_TRUS_D70mm_NN_LATE"), ("LN_MAXI", "SpinePhantom_LN_MAXI"),
+                         ("NN_MEAN", "SpinePhantom_NN_MEAN"), ("LN_MEAN", "SonixRP_TRUS_D70mm_LN_MEAN"))
 }
 ORIGIN_TOL_M = 1e-6   # 1 um: the reference's Offset has 6 significant digits
 

@@ -132,6 +132,7 @@ def test_metaimage_external_data_and_types(tmp_path):
                                     "CompressedData = True\nElementDataFile = v.raw\n")
     header, back = read_metaimage(tmp_path / "v.mhd")
     assert np.array_equal(back, data) and header["ElementType"] == "MET_SHORT"
-    (tmp_path / "bad.mha").write_text("NDims = 3\nDimSize = 4 3 2\nElementType = MET_LONG_LONG\nElementDataFile = LOCAL\n")
+    (tmp_path / "bad.mha").write_text("NDims = 3\nDimSize = 4 3 2\nElementType = MET_LONG_LONG\n"
+                                      "ElementDataFile = LOCAL\n")
     with pytest.raises(MetaImageError, match="ElementType"):
         read_metaimage(tmp_path / "bad.mha")

@@ -7,9 +7,17 @@ process: all pixel positions by one matrix product, nearest voxel, then ``np.bin
 accumulation of sums and counts; ``max_abs_diff`` compares its mean volume with ours. PLUS's fixed-point
 arithmetic (:mod:`reconstruction.plus_compounding`) is timed too. Hole filling: a 256^3 volume hit on every
 third z plane plus 20 % of the other voxels, filled by the ``[reconstruct]`` default elements.
+
+Times are wall-clock medians (the headline fields); ``cpu_*`` fields give the process's CPU-time medians
+of the same runs, and ``load_average`` the machine's 1-minute load when the benchmark ended, because on a
+shared machine wall time also counts other processes.
 """
 
 from __future__ import annotations
+
+import os
+import statistics
+import time
 
 import numpy as np
 
@@ -72,6 +80,19 @@ def holey_volume(side: int = 256, seed: int = 0) -> tuple[np.ndarray, np.ndarray
     return data, known
 
 
+def timed(fn, repeat: int) -> tuple[float, float]:
+    """(wall, cpu) median seconds of ``fn()`` over ``repeat`` runs after a warm-up."""
+    cpu = []
+
+    def once():
+        start = time.process_time()
+        fn()
+        cpu.append(time.process_time() - start)
+
+    wall = median_seconds(once, repeat=repeat)
+    return wall, statistics.median(cpu[1:])
+
+
 def run(repeat: int | None = None, quick: bool = False) -> dict:
     repeat = repeat or (3 if quick else 7)
     n_frames = 200 if quick else 1500
@@ -82,21 +103,21 @@ def run(repeat: int | None = None, quick: bool = False) -> dict:
     mask = np.ones(images.shape[1:], np.uint8)
     pixels = images.size
     note(f"{n_frames} frames of {images.shape[2]} x {images.shape[1]} into {grid.size} voxels")
-    rates = {}
+    rates, cpu_rates = {}, {}
     for method, (interpolation, mode, weighted) in METHODS.items():
         weights = confidence if weighted else None
         run_once = lambda: compounding.paste_frames(images, voxel_T_pixel, ok, mask, grid.shape, interpolation,
                                                     mode, pixel_weights=weights)
-        seconds = median_seconds(run_once, repeat=repeat)
-        rates[method] = round(pixels / seconds)
-        note(f"{method}: {pixels / seconds / 1e6:.1f} Mpixel/s")
+        seconds, cpu = timed(run_once, repeat)
+        rates[method], cpu_rates[method] = round(pixels / seconds), round(pixels / cpu)
+        note(f"{method}: {pixels / seconds / 1e6:.1f} Mpixel/s ({pixels / cpu / 1e6:.1f} by CPU time)")
     for method in ("nearest_mean", "linear_mean"):
         interpolation, mode, _ = METHODS[method]
-        seconds = median_seconds(lambda: plus_compounding.paste_frames_plus(
-            images, voxel_T_pixel, ok, mask, grid.shape, interpolation, mode), repeat=repeat)
-        rates[f"plus_{method}"] = round(pixels / seconds)
-        note(f"plus_{method}: {pixels / seconds / 1e6:.1f} Mpixel/s")
-    base_s = median_seconds(lambda: numpy_nearest_mean(images, voxel_T_pixel, grid.shape), repeat=max(1, repeat // 2))
+        seconds, cpu = timed(lambda: plus_compounding.paste_frames_plus(
+            images, voxel_T_pixel, ok, mask, grid.shape, interpolation, mode), repeat)
+        rates[f"plus_{method}"], cpu_rates[f"plus_{method}"] = round(pixels / seconds), round(pixels / cpu)
+        note(f"plus_{method}: {pixels / seconds / 1e6:.1f} Mpixel/s ({pixels / cpu / 1e6:.1f} by CPU time)")
+    base_s, base_cpu = timed(lambda: numpy_nearest_mean(images, voxel_T_pixel, grid.shape), max(1, repeat // 2))
     add_at_s = median_seconds(lambda: numpy_nearest_mean(images, voxel_T_pixel, grid.shape, use_add_at=True),
                               repeat=1, warmup=0)
     note(f"numpy bincount: {pixels / base_s / 1e6:.1f} Mpixel/s, add.at: {pixels / add_at_s / 1e6:.1f} Mpixel/s")
@@ -106,12 +127,14 @@ def run(repeat: int | None = None, quick: bool = False) -> dict:
     side = 96 if quick else 256
     data, known = holey_volume(side)
     elements = ReconstructParams().hole_filling
-    hole_s = median_seconds(lambda: fill_holes(data, known, elements), repeat=max(1, repeat // 2))
-    note(f"hole filling {side}^3 ({100 * (1 - known.mean()):.0f} % holes): {hole_s:.2f} s")
+    hole_s, hole_cpu = timed(lambda: fill_holes(data, known, elements), max(1, repeat // 2))
+    note(f"hole filling {side}^3 ({100 * (1 - known.mean()):.0f} % holes): {hole_s:.2f} s ({hole_cpu:.2f} s CPU)")
     return {
         "frames": n_frames, "frame_shape": list(images.shape[1:]), "voxels": grid.n_voxels,
         "pixels_per_s": rates,
+        "cpu_pixels_per_s": cpu_rates,
         "baseline_pixels_per_s": round(pixels / base_s),
+        "cpu_baseline_pixels_per_s": round(pixels / base_cpu),
         "baseline_add_at_pixels_per_s": round(pixels / add_at_s),
         "ratio_nearest_mean_vs_baseline": round(rates["nearest_mean"] * base_s / pixels, 2),
         "max_abs_diff_vs_baseline": diff,
@@ -119,5 +142,7 @@ def run(repeat: int | None = None, quick: bool = False) -> dict:
         "hole_filling_side": side,
         "hole_filling_hole_fraction": round(float(1 - known.mean()), 3),
         f"hole_filling_{side}_s": round(hole_s, 3),
+        f"cpu_hole_filling_{side}_s": round(hole_cpu, 3),
         "hole_filling_elements": [e.type for e in elements],
+        "load_average": round(os.getloadavg()[0], 2),
     }

@@ -40,11 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    out = args.out if args.out.suffix == ".h5" else args.out / stage.VOLUME_FILE
+    out_dir, out_file = (args.out.parent, args.out) if args.out.suffix == ".h5" else (args.out, None)
     spacing = None if args.spacing_mm is None else args.spacing_mm * 1e-3
     if spacing is not None and not 1e-5 <= spacing <= 1e-2:
         raise ValueError(f"--spacing-mm {args.spacing_mm} is out of range; allowed 0.01 to 10 mm")
-    stage.run(config.reconstruct, args.input, out, plus_config_path=args.plus_config, exports=tuple(args.export),
-              export_type=args.export_type, method=args.method, spacing_m=spacing, fill_holes=args.fill_holes,
-              arithmetic=args.arithmetic, record=not args.no_recording)
+    stage.run(config, out_dir, input_file=args.input, out_file=out_file, plus_config_path=args.plus_config,
+              exports=tuple(args.export), export_type=args.export_type, method=args.method, spacing_m=spacing,
+              fill_holes=args.fill_holes, arithmetic=args.arithmetic, record=not args.no_recording)
     return 0

@@ -12,44 +12,50 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from pipeline.config import RunConfig
 from pipeline.progress import say
 from pipeline.recording import stage_recording
 from pipeline.store.volume import Volume, write_volume
 from reconstruction.export import export_volume
 from reconstruction.plus_config import read_plus_config
-from reconstruction.reconstruct import ARITHMETICS, METHODS, ReconstructParams, reconstruct, settings_for
+from reconstruction.reconstruct import ARITHMETICS, METHODS, reconstruct, settings_for
 from reconstruction.tracked_frames import load_tracked_frames
 
 __all__ = ["ARITHMETICS", "METHODS", "VOLUME_FILE", "run", "log_volume"]
 VOLUME_FILE = "volume.h5"
+SCAN_FILE = "scan.h5"         # the scan stage's output (not imported: that stage pulls in the simulator)
 SLICE_MAX_SIDE = 256          # recording: slice planes are subsampled to at most this many vertices a side
 
 
-def run(params: ReconstructParams, input_path: str | Path, out_path: str | Path, *,
-        plus_config_path: str | Path | None = None, exports: tuple = (), export_type: str | None = None,
-        method: str | None = None, spacing_m: float | None = None, fill_holes: bool | None = None,
-        arithmetic: str | None = None, record: bool = True) -> Volume:
-    """Reconstruct ``input_path`` into ``out_path`` (volume.h5), optionally export .mha/.nrrd, and log
-    the volume to ``out_path``'s folder's run.rrd."""
-    out_path = Path(out_path)
+def run(config: RunConfig, out_dir: str | Path, *, input_file: str | Path | None = None,
+        out_file: str | Path | None = None, plus_config_path: str | Path | None = None, exports: tuple = (),
+        export_type: str | None = None, method: str | None = None, spacing_m: float | None = None,
+        fill_holes: bool | None = None, arithmetic: str | None = None, record: bool = True) -> Path:
+    """Reconstruct ``input_file`` (default ``out_dir/scan.h5``) into ``out_file`` (default
+    ``out_dir/volume.h5``), optionally export .mha/.nrrd, and log the volume to ``out_dir/run.rrd``.
+    Returns the volume file's path."""
+    out_dir = Path(out_dir)
+    input_file = Path(input_file) if input_file is not None else out_dir / SCAN_FILE
+    out_file = Path(out_file) if out_file is not None else out_dir / VOLUME_FILE
+    params = config.reconstruct
     plus_config = read_plus_config(plus_config_path) if plus_config_path is not None else None
     settings = settings_for(params, plus_config, method=method, spacing_m=spacing_m, fill_holes=fill_holes,
                             arithmetic=arithmetic)
-    frames = load_tracked_frames(input_path, plus_config)
+    frames = load_tracked_frames(input_file, plus_config)
     volume = reconstruct(frames, settings, params.max_memory_gb)
-    write_volume(out_path, volume)
+    write_volume(out_file, volume)
     kind = export_type or ("uint8" if settings.arithmetic == "plus" else "float32")
     for target in exports:
         export_volume(target, volume, kind)
     if record:
-        with stage_recording(out_path.parent, "reconstruct") as rec:
+        with stage_recording(out_dir, "reconstruct") as rec:
             log_volume(rec, volume, params.isosurface_percentile)
     shape = volume.data.shape
     say(f"reconstruct: {volume.parameters['frames_used']}/{volume.parameters['frames_total']} frames, "
         f"{shape[2]} x {shape[1]} x {shape[0]} voxels of {volume.spacing_m[0] * 1e3:g} mm, "
         f"{100 * volume.mask.mean():.1f} % hit, {100 * volume.filled.mean():.1f} % filled ({settings.method}, "
-        f"{settings.arithmetic}) -> {out_path}")
-    return volume
+        f"{settings.arithmetic}) -> {out_file}")
+    return out_file
 
 
 def log_volume(rec: rr.RecordingStream, volume: Volume, isosurface_percentile: float = 90.0) -> None:
