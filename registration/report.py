@@ -117,6 +117,45 @@ def distance_figure(path: Path, registration: Registration, target: SkinTarget) 
     return path
 
 
+def volume_slice_figure(path: Path, volume, registration: Registration, target: SkinTarget,
+                        spacing_m: float = 0.0005) -> Path:
+    """The ultrasound volume resliced in MRI coordinates (the x-z plane through the centre of its
+    compounded voxels) with the MRI skin's cut drawn on top, at the assumed pose and after registration."""
+    import trimesh
+    from scipy import ndimage
+
+    stages = [("after registration", registration.mri_T_base)]
+    if registration.assumed_mri_T_base is not None:
+        stages.insert(0, ("before (assumed pose)", registration.assumed_mri_T_base))
+    voxel_T_base = np.linalg.inv(volume.base_T_voxel())      # scaled, hence not se3.inv
+    hit = np.argwhere(volume.mask)[:, ::-1]                 # (x, y, z) indices of compounded voxels
+    fig, axes = plt.subplots(1, len(stages), figsize=(6 * len(stages), 4.8), squeeze=False)
+    for ax, (title, mri_T_base) in zip(axes[0], stages):
+        corners = se3.apply(mri_T_base @ volume.base_T_voxel(), hit.astype(float))
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        y = float(np.median(corners[:, 1]))
+        xs = np.arange(lo[0], hi[0], spacing_m)
+        zs = np.arange(lo[2], hi[2], spacing_m)
+        X, Z = np.meshgrid(xs, zs)
+        mri_points = np.stack([X.ravel(), np.full(X.size, y), Z.ravel()], axis=1)
+        ijk = se3.apply(voxel_T_base @ se3.inv(mri_T_base), mri_points)
+        image = ndimage.map_coordinates(volume.data, ijk[:, ::-1].T, order=1, cval=0.0).reshape(X.shape)
+        ax.imshow(image, extent=(1e3 * xs[0], 1e3 * xs[-1], 1e3 * zs[0], 1e3 * zs[-1]), origin="lower", cmap="gray")
+        cut = trimesh.intersections.mesh_plane(trimesh.Trimesh(target.vertices_m, target.faces, process=False),
+                                               [0.0, 1.0, 0.0], [0.0, y, 0.0])
+        for a, b in 1e3 * cut:
+            ax.plot([a[0], b[0]], [a[2], b[2]], color="tab:orange", lw=1.2)
+        ax.set_xlim(1e3 * xs[0], 1e3 * xs[-1])
+        ax.set_ylim(1e3 * zs[0], 1e3 * zs[-1])
+        ax.set_xlabel("MRI x (mm)")
+        ax.set_ylabel("MRI z (mm)")
+        ax.set_title(f"{title}: US volume at MRI y = {1e3 * y:.1f} mm, MRI skin in orange", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _matrix_md(T: list) -> str:
     rows = ["| " + " | ".join(f"{v:+.6f}" for v in row) + " |" for row in T]
     return "| | | | |\n|---|---|---|---|\n" + "\n".join(rows)
@@ -143,6 +182,9 @@ def write_markdown(path: Path, evaluation: dict, figures: dict[str, Path], input
                  f"{e['correction']['rotation_deg']:.2f} deg"] if e["correction"] else []),
               f"- Hessian eigenvalues (normalised): {', '.join(f'{v:.2e}' for v in obs['eigenvalues'])}; "
               f"condition number {obs['condition_number']:.3g}", ""]
+    if "mri_T_volume" in e:
+        lines += ["## Ultrasound volume in MRI coordinates: mri_T_volume (volume frame -> MRI, metres)", "",
+                  _matrix_md(e["mri_T_volume"]), ""]
     if "surface_distance_after" in e:
         lines += ["## Surface distances (contact points to MRI skin, mm)", "", "| | mean | 95th pct | max |",
                   "|---|---|---|---|"]

@@ -15,6 +15,7 @@ from pipeline.cli import main
 from acquisition.planning import PlanParams
 from pipeline.stages.plan import make_plan
 from pipeline.store.plan import write_plan
+from pipeline.store.volume import Volume, write_volume
 from registration.register import ASSUMED_POSE_ATTR
 from registration.report import read_registered_pose
 from registration.synthetic_scan import SyntheticScanParams, default_case, write_scan
@@ -95,6 +96,33 @@ def test_defaults_come_from_the_plan(files, tmp_path):
     assert doc["inputs"]["mri_mesh"].endswith("plan.h5 /surface")
     assert doc["inputs"]["assumed_base_T_phantom"].endswith("plan.h5 /base_T_phantom")
     assert doc["success"]
+
+
+def test_volume_gives_mri_T_volume_and_a_resliced_view(files, tmp_path):
+    """A synthetic volume (tissue bright inside the skin at the true pose) registered with the scan: the
+    result maps the volume frame into MRI coordinates."""
+    root, case, _ = files
+    spacing = 0.002
+    origin = case.true_base_T_phantom[:3, 3] + [-0.07, -0.06, -0.09]
+    shape = (50, 60, 70)                                   # (Z, Y, X) voxels of 2 mm
+    k, j, i = np.indices(shape)
+    base = origin + spacing * np.stack([i, j, k], axis=-1).reshape(-1, 3)
+    mesh = trimesh.Trimesh(case.vertices_m, case.faces)
+    inside = mesh.contains(se3.apply(se3.inv(case.true_base_T_phantom), base)).reshape(shape)
+    volume = Volume(data=np.where(inside, 120.0, 5.0).astype(np.float32), weight=inside.astype(np.float32),
+                    mask=inside, spacing_m=np.full(3, spacing), origin_m=origin, filled=np.zeros(shape, bool))
+    write_volume(tmp_path / "volume.h5", volume)
+    out = tmp_path / "registration.json"
+    assert main(["register", "--scan", str(root / "scan.h5"), "--volume", str(tmp_path / "volume.h5"),
+                 "--mri", str(root / "skin.stl"), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    mri_T_volume = np.array(doc["mri_T_volume"])
+    np.testing.assert_allclose(mri_T_volume, np.array(doc["mri_T_base"]) @ volume.base_T_volume, atol=1e-12)
+    # the volume's first voxel lands where the true pose puts it in the MRI frame (within the registration error)
+    true_mri = se3.apply(se3.inv(case.true_base_T_phantom), origin[None])[0]
+    assert np.linalg.norm(mri_T_volume[:3, 3] - true_mri) < 1e-3
+    assert (tmp_path / doc["figures"]["volume in MRI coordinates"]).stat().st_size > 10_000
+    assert "mri_T_volume" in (tmp_path / "registration.md").read_text()
 
 
 def test_bad_inputs_fail_with_one_line(files, tmp_path, capsys):

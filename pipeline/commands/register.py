@@ -27,6 +27,8 @@ HELP = "register the scan's skin contact points to the MRI skin mesh -> registra
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scan", type=Path, required=True, help="scan.h5 of the acquisition")
+    parser.add_argument("--volume", type=Path, default=None,
+                        help="volume.h5 of the reconstruction (optional): adds mri_T_volume and a resliced view")
     parser.add_argument("--mri", type=Path, default=None,
                         help="the MRI (NIfTI/NRRD, skin segmented) or its skin mesh (STL/OBJ/PLY); default: the plan's surface")
     parser.add_argument("--units", choices=tuple(UNIT_SCALE), default="mm",
@@ -75,5 +77,6 @@ def run(args: argparse.Namespace) -> int:
     plan = args.plan if args.plan is not None else args.scan.parent / "plan.h5"
     out = args.out if args.out.suffix == ".json" else args.out / register_stage.REGISTRATION_FILE
     register_stage.run(config, out.parent, scan_file=args.scan, plan_file=plan if plan.is_file() or args.plan else None,
+                       volume_file=args.volume,
                        surface=surface, surface_name=str(args.mri or ""), base_T_phantom=base_T_phantom, landmarks_m=landmarks, out_file=out)
     return 0

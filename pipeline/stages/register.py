@@ -7,6 +7,9 @@ Inputs and where their defaults come from:
 - the MRI skin mesh (phantom = MRI frame, metres): given, else the plan's surface;
 - the assumed ``base_T_phantom`` (the start): given, else the plan's, else the scan attribute
   :data:`registration.register.ASSUMED_POSE_ATTR`; none at all starts from a global alignment;
+- the reconstructed volume (optional; ``out_dir/volume.h5`` if present): the result then also holds
+  ``mri_T_volume`` (volume frame -> MRI, to fuse the two in 3D Slicer) and the report shows the volume
+  resliced in MRI coordinates with the MRI skin drawn on it;
 - simulation truth for evaluation only: the scan's ``/ground_truth/base_T_phantom`` (else the plan's),
   and landmarks (lesion centroids, fiducials): given, else those of the tissue model named by the
   scan's own ``@config`` (what ``rbus scan`` simulated), else none.
@@ -26,6 +29,7 @@ from pipeline.progress import say
 from pipeline.recording import stage_recording
 from pipeline.store.plan import read_plan
 from pipeline.store.scan import read_scan
+from pipeline.store.volume import read_volume
 from registration import report
 from registration.register import ASSUMED_POSE_ATTR, evaluate, register_scan
 from registration.skin_target import SkinTarget
@@ -51,7 +55,7 @@ def landmarks_from_scan(attrs: dict) -> tuple[dict[str, np.ndarray] | None, str]
 
 
 def run(config: RunConfig, out_dir: str | Path, *, scan_file: str | Path | None = None,
-        plan_file: str | Path | None = None, surface: tuple[np.ndarray, np.ndarray] | None = None,
+        plan_file: str | Path | None = None, volume_file: str | Path | None = None, surface: tuple[np.ndarray, np.ndarray] | None = None,
         surface_name: str = "", base_T_phantom: np.ndarray | None = None,
         landmarks_m: dict[str, np.ndarray] | None = None, out_file: str | Path | None = None) -> Path:
     """Register the scan to the MRI skin and write ``registration.json`` (default ``out_dir/``), its
@@ -65,6 +69,10 @@ def run(config: RunConfig, out_dir: str | Path, *, scan_file: str | Path | None 
     plan_path = Path(plan_file) if plan_file is not None else out_dir / "plan.h5"
     plan = read_plan(plan_path, with_ground_truth=True) if (plan_file is not None or plan_path.is_file()) else None
     inputs = {"scan": str(scan_path)}
+    volume_path = Path(volume_file) if volume_file is not None else out_dir / "volume.h5"
+    volume = read_volume(volume_path) if (volume_file is not None or volume_path.is_file()) else None
+    if volume is not None:
+        inputs["volume"] = str(volume_path)
     if surface is None:
         if plan is None:
             raise FileNotFoundError(f"no MRI skin mesh: {plan_path} does not exist and no --mri was given; "
@@ -96,6 +104,10 @@ def run(config: RunConfig, out_dir: str | Path, *, scan_file: str | Path | None 
     stem = json_path.with_suffix("")
     figures = {"overlay before/after": report.overlay_figure(stem.with_name(stem.name + "_overlay.png"), registration, target),
                "surface distances": report.distance_figure(stem.with_name(stem.name + "_distances.png"), registration, target)}
+    if volume is not None:
+        evaluation["mri_T_volume"] = (registration.mri_T_base @ volume.base_T_volume).tolist()
+        figures["volume in MRI coordinates"] = report.volume_slice_figure(
+            stem.with_name(stem.name + "_volume.png"), volume, registration, target)
     evaluation["figures"] = {name: p.name for name, p in figures.items()}
     report.write_json(json_path, evaluation, inputs)
     report.write_markdown(json_path.with_suffix(".md"), evaluation, figures, inputs)
