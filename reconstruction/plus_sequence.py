@@ -20,6 +20,7 @@ from pipeline.errors import InputError
 from reconstruction import frame_names, metaimage
 
 _FRAME_FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
+NRRD_ORIENTATION = "ultrasound image orientation"  # PLUS's key in .nrrd; .mha uses UltrasoundImageOrientation
 
 
 class SequenceError(InputError):
@@ -70,7 +71,7 @@ def read_sequence(path: str | Path, image_frame: str = frame_names.IMAGE_FRAME) 
             raise SequenceError(f"{path}: a sequence holds 2D frames (NDims 2 or 3), got an array of shape "
                                 f"{data.shape}")
         spacing = np.array([float(v) for v in header.get("ElementSpacing", "1 1 1").split()[:2]])
-    orientation = header.get("UltrasoundImageOrientation", "MF").upper()
+    orientation = header.get("UltrasoundImageOrientation", header.get(NRRD_ORIENTATION, "MF")).upper()
     if orientation[:1] == "U":
         images = images[:, :, ::-1]
     if orientation[1:2] == "N":
@@ -197,14 +198,16 @@ def write_sequence(path: str | Path, seq: PlusSequence, compress: bool = True,
     sx, sy = (float(v) for v in seq.image_spacing)
     if path.suffix.lower() == ".nrrd":
         import nrrd
-        header = {"type": str(images.dtype), "dimension": 3, "space": "left-posterior-superior",
-                  "sizes": list(reversed(images.shape)), "kinds": ["domain", "domain", "list"],
-                  "space directions": [[sx, 0.0, 0.0], [0.0, sy, 0.0], [np.nan] * 3],
+        # PLUS's and Slicer's sequence layout: 3 spatial axes (the third of size 1) and a 'list' axis of frames
+        n, h, w = images.shape
+        header = {"type": str(images.dtype), "dimension": 4, "space": "left-posterior-superior",
+                  "sizes": [w, h, 1, n], "kinds": ["domain", "domain", "domain", "list"],
+                  "space directions": [[sx, 0.0, 0.0], [0.0, sy, 0.0], [0.0, 0.0, 1.0], [np.nan] * 3],
                   "space origin": [0.0, 0.0, 0.0], "encoding": "gzip" if compress else "raw",
-                  "UltrasoundImageOrientation": "MF", **fields}
+                  NRRD_ORIENTATION: "MF", "ultrasound image type": "BRIGHTNESS", **fields}
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".partial.nrrd")
-        nrrd.write(str(tmp), images, header, index_order="C")
+        nrrd.write(str(tmp), images[:, None], header, index_order="C")
         tmp.replace(path)
         return path
     header = {"AnatomicalOrientation": "RAI", "CenterOfRotation": "0 0 0", "Kinds": "domain domain list",
