@@ -424,6 +424,6 @@ class UltrasoundSimulator:
         """Scanner display of an envelope (rows, columns): electronic noise, TGC, log compression -> uint8."""
         noise = rng.standard_exponential(envelope.shape, dtype=np.float32)
         power = envelope * envelope + self.noise_power * noise
-        level_db = 10.0 * np.log10(power) + self.tgc_db
+        level_db = 10.0 * np.log10(np.maximum(power, np.float32(1e-30))) + self.tgc_db  # 1e-30: -300 dB, black
         scale = 255.0 / self.params.dynamic_range_db
         return np.clip((level_db + self.params.dynamic_range_db) * scale, 0.0, 255.0).astype(np.uint8)

@@ -19,7 +19,6 @@ import numpy as np
 from acquisition.compression import column_compression
 from acquisition.paper_phantom import PaperPhantomParams, build_paper_phantom, surface_depth_m, tilt_rad
 from acquisition.speckle import scatterer_field
-from acquisition.tissue import LABEL
 from acquisition.ultrasound import AIR, BONE, GEL, UltrasoundSimulator
 from pipeline import se3
 from pipeline.bench import median_seconds, note
