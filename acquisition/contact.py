@@ -100,15 +100,38 @@ def flange_wrench(base_T_flange: np.ndarray, base_T_phantom: np.ndarray, base_T_
 
 
 @numba.njit(cache=True, fastmath=True)
-def _contact_kernel(points, R, t, v, w, nearest, normal, point_area, e_star, alpha, mu, v_slip, ramp):
-    """Face points (N, 3) in the probe frame mapped to the phantom frame, their penetration (N,) and the
-    wrench (force, moment about t) (6,) for a probe at (R, t) moving with (v, w) relative to the tissue."""
+def _contact_kernel(points, R_probe, p_probe, w_base, v_base, R_phantom, p_phantom, nearest, normal, queried_at,
+                    requery, point_area, e_star, alpha, mu, v_slip, ramp):
+    """One contact evaluation, everything in scalar loops (it runs every physics step).
+
+    The probe pose (R_probe, p_probe) and velocity (w, v of its origin) are in the base frame, the tissue
+    pose (R_phantom, p_phantom) too. Returns the face points in the phantom frame (N, 3), their penetration
+    (N,), the wrench (force, moment about the probe origin) in base coordinates (6,), and False if a face
+    point has moved more than ``requery`` from where its nearest surface point was queried (then nothing
+    else is computed and the caller queries again).
+    """
     n = points.shape[0]
+    R = np.zeros((3, 3))                          # phantom_R_probe = R_phantom^T R_probe
+    t = np.zeros(3)                               # the probe origin, the velocities: in the phantom frame
+    v = np.zeros(3)
+    w = np.zeros(3)
+    for a in range(3):
+        for b in range(3):
+            t[a] += R_phantom[b, a] * (p_probe[b] - p_phantom[b])
+            v[a] += R_phantom[b, a] * v_base[b]
+            w[a] += R_phantom[b, a] * w_base[b]
+            for c in range(3):
+                R[a, b] += R_phantom[c, a] * R_probe[c, b]
     x = np.empty((n, 3))
+    depth = np.zeros(n)
+    out = np.zeros(6)
+    moved = 0.0
     for i in range(n):
         for a in range(3):
             x[i, a] = R[a, 0] * points[i, 0] + R[a, 1] * points[i, 1] + R[a, 2] * points[i, 2] + t[a]
-    depth = np.zeros(n)
+            moved = max(moved, abs(x[i, a] - queried_at[i, a]))
+    if moved > requery:
+        return x, depth, out, False
     count = 0.0
     for i in range(n):
         d = -((x[i, 0] - nearest[i, 0]) * normal[i, 0] + (x[i, 1] - nearest[i, 1]) * normal[i, 1]
@@ -116,11 +139,12 @@ def _contact_kernel(points, R, t, v, w, nearest, normal, point_area, e_star, alp
         if d > 0.0:
             depth[i] = d
             count += min(d / ramp, 1.0)
-    out = np.zeros(6)
     if count == 0.0:
-        return x, depth, out
+        return x, depth, out, True
     radius = np.sqrt(count * point_area / np.pi)
     k = 2.0 * e_star * radius / count
+    f = np.zeros(3)
+    m = np.zeros(3)
     for i in range(n):
         if depth[i] == 0.0:
             continue
@@ -136,13 +160,17 @@ def _contact_kernel(points, R, t, v, w, nearest, normal, point_area, e_star, alp
         tx, ty, tz = ux - un * nx, uy - un * ny, uz - un * nz
         g = mu * fn / np.sqrt(tx * tx + ty * ty + tz * tz + v_slip * v_slip)
         fx, fy, fz = fn * nx - g * tx, fn * ny - g * ty, fn * nz - g * tz
-        out[0] += fx
-        out[1] += fy
-        out[2] += fz
-        out[3] += ry * fz - rz * fy
-        out[4] += rz * fx - rx * fz
-        out[5] += rx * fy - ry * fx
-    return x, depth, out
+        f[0] += fx
+        f[1] += fy
+        f[2] += fz
+        m[0] += ry * fz - rz * fy
+        m[1] += rz * fx - rx * fz
+        m[2] += rx * fy - ry * fx
+    for a in range(3):
+        for b in range(3):
+            out[a] += R_phantom[a, b] * f[b]
+            out[3 + a] += R_phantom[a, b] * m[b]
+    return x, depth, out, True
 
 
 class TissueContact:
@@ -171,34 +199,51 @@ class TissueContact:
         self.face_points_m = probe.face_points_m(params.elevation_points).reshape(-1, 3)
         self.point_area_m2 = probe.aperture_m * probe.elevation_m / len(self.face_points_m)
         self._queried_at = np.full_like(self.face_points_m, np.inf)
+        self._last = (np.zeros(len(self.face_points_m)), np.zeros(6), np.eye(4))
         self._nearest = np.zeros_like(self.face_points_m)
         self._normal = np.zeros_like(self.face_points_m)
         self.queries = 0
 
-    def _refresh(self, points_phantom: np.ndarray) -> bool:
-        """Query the nearest surface points again if a face point moved too far; True if it did."""
-        moved = np.abs(points_phantom - self._queried_at).max()
-        if moved <= self.params.requery_distance_m:
-            return False
+    def _query(self, points_phantom: np.ndarray) -> None:
+        """Nearest surface points and their triangle normals for face points (N, 3), phantom frame."""
         result = self._scene.compute_closest_points(o3d.core.Tensor(points_phantom.astype(np.float32)))
         self._nearest = result["points"].numpy().astype(float)
         self._normal = result["primitive_normals"].numpy().astype(float)
         self._queried_at = points_phantom
         self.queries += 1
-        return True
+
+    def wrench_in_base(self, base_R_probe: np.ndarray, base_p_probe: np.ndarray, omega: np.ndarray,
+                       velocity: np.ndarray, base_T_phantom: np.ndarray) -> np.ndarray:
+        """Contact wrench (force, moment about the probe origin) in base coordinates (6,) for the probe at
+        (base_R_probe (3, 3), base_p_probe (3,)) moving with angular velocity ``omega`` and origin velocity
+        ``velocity`` (base frame, the tissue at rest) against the tissue at ``base_T_phantom``. The per-point
+        penetration is kept for :meth:`last_state`."""
+        p = self.params
+        base_R_phantom = np.ascontiguousarray(base_T_phantom[:3, :3])
+        base_p_phantom = np.ascontiguousarray(base_T_phantom[:3, 3])
+        for _ in range(2):  # the second pass runs after a fresh nearest-point query
+            points, depth, wrench, valid = _contact_kernel(
+                self.face_points_m, base_R_probe, base_p_probe, omega, velocity, base_R_phantom,
+                base_p_phantom, self._nearest, self._normal, self._queried_at, p.requery_distance_m,
+                self.point_area_m2, p.effective_modulus_pa, p.hunt_crossley_alpha_s_per_m,
+                p.friction_coefficient, p.friction_velocity_m_per_s, p.contact_ramp_m)
+            if valid:
+                break
+            self._query(points)
+        self._last = (depth, wrench, base_T_phantom)
+        return wrench
+
+    def last_state(self) -> ContactState:
+        """The contact of the last evaluation, in the phantom frame."""
+        depth, wrench, base_T_phantom = self._last
+        R = base_T_phantom[:3, :3].T
+        return ContactState(depth.reshape(self.face_points_shape), R @ wrench[:3], R @ wrench[3:])
 
     def evaluate(self, phantom_T_probe: np.ndarray, velocity_phantom: np.ndarray = np.zeros(6)) -> ContactState:
         """Contact at probe pose ``phantom_T_probe`` (4, 4) moving with ``velocity_phantom`` = (v, w) of the
         probe origin relative to the tissue, phantom coordinates (m/s, rad/s)."""
-        T = np.ascontiguousarray(phantom_T_probe, dtype=float)
+        T = np.asarray(phantom_T_probe, float)
         velocity_phantom = np.asarray(velocity_phantom, float)
-        p = self.params
-        for _ in range(2):  # a second pass only if the first moved the face too far from the cached points
-            points, depth, wrench = _contact_kernel(
-                self.face_points_m, T[:3, :3], T[:3, 3], velocity_phantom[:3], velocity_phantom[3:],
-                self._nearest, self._normal, self.point_area_m2, p.effective_modulus_pa,
-                p.hunt_crossley_alpha_s_per_m, p.friction_coefficient, p.friction_velocity_m_per_s,
-                p.contact_ramp_m)
-            if not self._refresh(points):
-                break
-        return ContactState(depth.reshape(self.face_points_shape), wrench[:3], wrench[3:])
+        self.wrench_in_base(np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
+                            velocity_phantom[3:].copy(), velocity_phantom[:3].copy(), np.eye(4))
+        return self.last_state()

@@ -72,7 +72,7 @@ class MujocoRobot:
         self.steps_per_period = steps
         self.contact_model = contact
         self.contact: ContactState | None = None   # ground truth: the contact at the last physics step
-        self._tau_ext = np.zeros(scene.model.nv)
+        self._tau_ext = np.zeros(scene.model.nv)   # J^T of the contact wrench (applied at the last step)
         self._velocity = np.zeros(6)
 
     @property
@@ -86,29 +86,23 @@ class MujocoRobot:
                                 tau_ext=self._tau_ext.copy())
 
     def command(self, tau: np.ndarray) -> None:
-        m, d = self.scene.model, self.scene.data
+        m, d, scene = self.scene.model, self.scene.data, self.scene
         d.ctrl[:] = tau
+        body = scene.probe_body
+        base_T_phantom = scene.base_T_phantom
         for _ in range(self.steps_per_period):
             if self.contact_model is not None:
-                self._apply_contact()
+                # the probe body's centre of mass is its origin, so xfrc_applied is the wrench at the origin
+                mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, body, self._velocity, 0)
+                d.xfrc_applied[body] = self.contact_model.wrench_in_base(
+                    d.xmat[body].reshape(3, 3), d.xpos[body], self._velocity[:3], self._velocity[3:],
+                    base_T_phantom)
             mujoco.mj_step(m, d)
-
-    def _apply_contact(self) -> None:
-        m, d, scene = self.scene.model, self.scene.data, self.scene
-        base_T_phantom = scene.base_T_phantom
-        base_T_probe = scene.body_pose(scene.probe_body)
-        R = base_T_phantom[:3, :3].T
-        phantom_T_probe = np.eye(4)
-        phantom_T_probe[:3, :3] = R @ base_T_probe[:3, :3]
-        phantom_T_probe[:3, 3] = R @ (base_T_probe[:3, 3] - base_T_phantom[:3, 3])
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, scene.probe_body, self._velocity, 0)
-        velocity = np.concatenate([R @ self._velocity[3:], R @ self._velocity[:3]])   # (v, w) phantom
-        self.contact = state = self.contact_model.evaluate(phantom_T_probe, velocity)
-        d.qfrc_applied[:] = 0.0
-        mujoco.mj_applyFT(m, d, base_T_phantom[:3, :3] @ state.force_phantom_n,
-                          base_T_phantom[:3, :3] @ state.torque_phantom_nm, base_T_probe[:3, 3],
-                          scene.probe_body, d.qfrc_applied)
-        self._tau_ext = d.qfrc_applied.copy()
+        if self.contact_model is not None:
+            self.contact = self.contact_model.last_state()
+            self._tau_ext[:] = 0.0
+            mujoco.mj_applyFT(m, d, d.xfrc_applied[body, :3].copy(), d.xfrc_applied[body, 3:].copy(),
+                              d.xpos[body].copy(), body, self._tau_ext)
 
     def flange_force_torque(self) -> np.ndarray:
         """The flange force/torque sensor: contact (f, m) on the probe in flange coordinates, (6,)."""
