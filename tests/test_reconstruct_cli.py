@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import subprocess
+
 import h5py
 import numpy as np
 import pytest
 
 from pipeline.cli import main
+from pipeline.recording import rerun_cli
 from pipeline.store.scan import ScanWriter, read_scan
 from pipeline.store.volume import read_volume
 from reconstruction.export import read_volume_image
@@ -41,7 +44,11 @@ def test_reconstruct_scan_with_recording_and_exports(tmp_path):
     for name in ("v.nrrd", "v.mha"):
         data, spacing, origin = read_volume_image(out / name)
         assert np.allclose(data, volume.data) and spacing == pytest.approx(volume.spacing_m)
-    assert (out / "run.rrd").stat().st_size > 10_000 and (out / "rerun" / "reconstruct.rrd").is_file()
+    assert (out / "run.rrd").stat().st_size > 10_000
+    printed = subprocess.run([rerun_cli(), "rrd", "print", str(out / "rerun" / "reconstruct.rrd")],
+                             capture_output=True, text=True, check=True).stdout
+    for entity in ("slice_xy", "slice_xz", "slice_yz", "isosurface"):
+        assert f"world/volume/{entity}" in printed
 
 
 def test_methods_and_spacing_override(tmp_path):

@@ -85,12 +85,15 @@ def log_volume(rec: rr.RecordingStream, volume: Volume, isosurface_percentile: f
         tri = np.concatenate([np.stack([k, k + b, k + 1], 1), np.stack([k + 1, k + b, k + b + 1], 1)])
         rec.log(f"world/volume/slice_{name}", rr.Mesh3D(vertex_positions=points, triangle_indices=tri,
                                                         vertex_colors=colors), static=True)
-    if known.sum() > 8 and min(data.shape) >= 2:
+    values = data[known]
+    if values.size > 8 and min(data.shape) >= 2:
         from skimage.measure import marching_cubes
-        level = float(np.percentile(data[known], isosurface_percentile))
-        lo_, hi_ = float(data.min()), float(data.max())
-        if lo_ < level < hi_:
-            verts, faces, _, _ = marching_cubes(data, level=level, step_size=max(1, max(data.shape) // 160))
+        level = float(np.percentile(values, isosurface_percentile))
+        if not values.min() < level < values.max():   # e.g. two-valued data: take the middle of the range
+            level = 0.5 * float(np.percentile(values, 1) + np.percentile(values, 99))
+        if values.min() < level < values.max():
+            verts, faces, _, _ = marching_cubes(data, level=level, mask=known,
+                                                step_size=max(1, max(data.shape) // 160))
             points = verts[:, ::-1] @ base_T_voxel[:3, :3].T + base_T_voxel[:3, 3]
             rec.log("world/volume/isosurface", rr.Mesh3D(vertex_positions=points, triangle_indices=faces,
                                                          albedo_factor=[120, 200, 255, 200]), static=True)
