@@ -60,10 +60,7 @@ def load_tracked_frames(path: str | Path, plus_config: PlusConfig | None = None)
 def _from_scan(path: Path) -> TrackedFrames:
     scan = read_scan(path)
     frames = scan.frames
-    n = scan.n_frames
-    for name in ("image", "base_T_probe"):
-        if len(frames[name]) != n:
-            raise InputError(f"{path}: /frames/{name} has {len(frames[name])} rows for {n} frames")
+    n = scan.n_frames  # read_scan has checked that every frame field has n rows
     probe_T_image = np.asarray(scan.probe_T_image, float)
     if not np.isfinite(probe_T_image).all() or abs(np.linalg.det(probe_T_image[:3, :3])) < 1e-30:
         raise InputError(f"{path}: /calibration/probe_T_image is not an invertible finite matrix; recalibrate")
