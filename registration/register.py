@@ -114,7 +114,7 @@ def register_contacts(contacts: ContactPoints, target: SkinTarget, assumed_mri_T
         result = (np.asarray(assumed_mri_T_base, float) if obs.n_points < params.min_points
                   else observability.restrict_update(icp.mri_T_base, assumed_mri_T_base, obs))
     reg = Registration(result, icp, obs, contacts, assumed_mri_T_base)
-    c = reg.correction
+    c = reg.correction if icp.start == "assumed" else None   # a global start does not lean on the assumed pose
     if c is not None and (c["translation_mm"] > 1e3 * params.max_correction_m or c["rotation_deg"] > params.max_correction_deg):
         reg = Registration(result, icp, obs, contacts, assumed_mri_T_base,
                            f"the registration moved the assumed pose by {c['translation_mm']:.1f} mm and "
