@@ -6,6 +6,11 @@ hash of the cell's integer index and a seed, so the field needs no storage, is t
 frame looks at it (compounding overlapping frames sees the same speckle) and is deterministic for a
 seed. Amplitudes have zero mean and unit mean power over occupied cells; the simulator scales them by
 each tissue's scattering strength.
+
+The simulator samples the field along each scan line only (no integration over the beam's elevation
+width), so two frames share speckle where they sample the same tissue points and decorrelate once the
+probe moves by about one cell across the beam; a real beam's ~1 mm elevation width would keep
+neighbouring frames partly correlated.
 """
 
 from __future__ import annotations
