@@ -47,8 +47,9 @@ class ContactParams:
     friction_velocity_m_per_s: float = param(1e-3, lo=1e-6, hi=0.1,
                                              doc="sliding speed below which friction is ramped to zero, m/s")
     elevation_points: int = param(3, lo=1, hi=16, doc="face sample points across the elevation per scan line")
-    requery_distance_m: float = param(1e-3, lo=1e-5, hi=0.01,
-                                      doc="relative motion that triggers a new nearest-point query, m")
+    requery_distance_m: float = param(1e-3, lo=0.0, hi=0.01,
+                                      doc="relative motion that triggers a new nearest-point query, m "
+                                          "(0: query at every evaluation)")
     contact_ramp_m: float = param(2e-4, lo=1e-6, hi=0.005,
                                   doc="penetration over which a point counts fully into the contact area, m")
 
@@ -101,7 +102,7 @@ def flange_wrench(base_T_flange: np.ndarray, base_T_phantom: np.ndarray, base_T_
 
 @numba.njit(cache=True, fastmath=True)
 def _contact_kernel(points, R_probe, p_probe, w_base, v_base, R_phantom, p_phantom, nearest, normal, queried_at,
-                    requery, point_area, e_star, alpha, mu, v_slip, ramp):
+                    coefficients):
     """One contact evaluation, everything in scalar loops (it runs every physics step).
 
     The probe pose (R_probe, p_probe) and velocity (w, v of its origin) are in the base frame, the tissue
@@ -110,6 +111,9 @@ def _contact_kernel(points, R_probe, p_probe, w_base, v_base, R_phantom, p_phant
     point has moved more than ``requery`` from where its nearest surface point was queried (then nothing
     else is computed and the caller queries again).
     """
+    requery, point_area, e_star, alpha, mu, v_slip, ramp = (coefficients[0], coefficients[1], coefficients[2],
+                                                            coefficients[3], coefficients[4], coefficients[5],
+                                                            coefficients[6])
     n = points.shape[0]
     R = np.zeros((3, 3))                          # phantom_R_probe = R_phantom^T R_probe
     t = np.zeros(3)                               # the probe origin, the velocities: in the phantom frame
@@ -199,7 +203,10 @@ class TissueContact:
         self.face_points_m = probe.face_points_m(params.elevation_points).reshape(-1, 3)
         self.point_area_m2 = probe.aperture_m * probe.elevation_m / len(self.face_points_m)
         self._queried_at = np.full_like(self.face_points_m, np.inf)
-        self._last = (np.zeros(len(self.face_points_m)), np.zeros(6), np.eye(4))
+        self._last = (np.zeros(len(self.face_points_m)), np.zeros(6), np.eye(3))
+        self._coefficients = np.array([params.requery_distance_m, self.point_area_m2, params.effective_modulus_pa,
+                                       params.hunt_crossley_alpha_s_per_m, params.friction_coefficient,
+                                       params.friction_velocity_m_per_s, params.contact_ramp_m])
         self._nearest = np.zeros_like(self.face_points_m)
         self._normal = np.zeros_like(self.face_points_m)
         self.queries = 0
@@ -213,31 +220,27 @@ class TissueContact:
         self.queries += 1
 
     def wrench_in_base(self, base_R_probe: np.ndarray, base_p_probe: np.ndarray, omega: np.ndarray,
-                       velocity: np.ndarray, base_T_phantom: np.ndarray) -> np.ndarray:
+                       velocity: np.ndarray, base_R_phantom: np.ndarray, base_p_phantom: np.ndarray) -> np.ndarray:
         """Contact wrench (force, moment about the probe origin) in base coordinates (6,) for the probe at
         (base_R_probe (3, 3), base_p_probe (3,)) moving with angular velocity ``omega`` and origin velocity
-        ``velocity`` (base frame, the tissue at rest) against the tissue at ``base_T_phantom``. The per-point
-        penetration is kept for :meth:`last_state`."""
-        p = self.params
-        base_R_phantom = np.ascontiguousarray(base_T_phantom[:3, :3])
-        base_p_phantom = np.ascontiguousarray(base_T_phantom[:3, 3])
+        ``velocity`` (base frame, the tissue at rest) against the tissue at (base_R_phantom (3, 3),
+        base_p_phantom (3,)); all C-contiguous float64. The per-point penetration is kept for
+        :meth:`last_state`."""
         for _ in range(2):  # the second pass runs after a fresh nearest-point query
             points, depth, wrench, valid = _contact_kernel(
                 self.face_points_m, base_R_probe, base_p_probe, omega, velocity, base_R_phantom,
-                base_p_phantom, self._nearest, self._normal, self._queried_at, p.requery_distance_m,
-                self.point_area_m2, p.effective_modulus_pa, p.hunt_crossley_alpha_s_per_m,
-                p.friction_coefficient, p.friction_velocity_m_per_s, p.contact_ramp_m)
+                base_p_phantom, self._nearest, self._normal, self._queried_at, self._coefficients)
             if valid:
                 break
             self._query(points)
-        self._last = (depth, wrench, base_T_phantom)
+        self._last = (depth, wrench, base_R_phantom)
         return wrench
 
     def last_state(self) -> ContactState:
         """The contact of the last evaluation, in the phantom frame."""
-        depth, wrench, base_T_phantom = self._last
-        R = base_T_phantom[:3, :3].T
-        return ContactState(depth.reshape(self.face_points_shape), R @ wrench[:3], R @ wrench[3:])
+        depth, wrench, base_R_phantom = self._last
+        return ContactState(depth.reshape(self.face_points_shape), base_R_phantom.T @ wrench[:3],
+                            base_R_phantom.T @ wrench[3:])
 
     def evaluate(self, phantom_T_probe: np.ndarray, velocity_phantom: np.ndarray = np.zeros(6)) -> ContactState:
         """Contact at probe pose ``phantom_T_probe`` (4, 4) moving with ``velocity_phantom`` = (v, w) of the
@@ -245,5 +248,5 @@ class TissueContact:
         T = np.asarray(phantom_T_probe, float)
         velocity_phantom = np.asarray(velocity_phantom, float)
         self.wrench_in_base(np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
-                            velocity_phantom[3:].copy(), velocity_phantom[:3].copy(), np.eye(4))
+                            velocity_phantom[3:].copy(), velocity_phantom[:3].copy(), np.eye(3), np.zeros(3))
         return self.last_state()

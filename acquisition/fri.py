@@ -89,14 +89,15 @@ class MujocoRobot:
         m, d, scene = self.scene.model, self.scene.data, self.scene
         d.ctrl[:] = tau
         body = scene.probe_body
-        base_T_phantom = scene.base_T_phantom
+        base_R_phantom = np.ascontiguousarray(scene.base_T_phantom[:3, :3])
+        base_p_phantom = np.ascontiguousarray(scene.base_T_phantom[:3, 3])
         for _ in range(self.steps_per_period):
             if self.contact_model is not None:
                 # the probe body's centre of mass is its origin, so xfrc_applied is the wrench at the origin
                 mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, body, self._velocity, 0)
                 d.xfrc_applied[body] = self.contact_model.wrench_in_base(
                     d.xmat[body].reshape(3, 3), d.xpos[body], self._velocity[:3], self._velocity[3:],
-                    base_T_phantom)
+                    base_R_phantom, base_p_phantom)
             mujoco.mj_step(m, d)
         if self.contact_model is not None:
             self.contact = self.contact_model.last_state()

@@ -103,7 +103,7 @@ class RobotModel:
         return Dynamics(M=M, coriolis=d.nle - gravity, gravity=gravity,
                         base_T_probe=d.oMf[self.probe_frame].homogeneous,
                         jacobian=pin.getFrameJacobian(m, d, self.probe_frame, pin.LOCAL),
-                        kinetic_energy=float(0.5 * dq @ M @ dq))
+                        kinetic_energy=0.5 * float(np.dot(dq, M.dot(dq))))
 
     def base_T_probe(self, q: np.ndarray) -> np.ndarray:
         """Probe pose (4, 4) at configuration q."""

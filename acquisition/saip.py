@@ -30,11 +30,52 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from acquisition.robot_model import RobotModel
 from acquisition.spatial_spring import SpatialSpring
 from pipeline.params import param
+
+
+@numba.njit(cache=True)
+def _saip_law(J, W, V, T, dq, coriolis, gravity, M_diag, q, damping, limit_lo, limit_hi, limit_k, tank, eps,
+              dq_max, dt, tau_max, energy_limit, max_energy, power_limit, max_power, tanks, compensate_gravity):
+    """Steps 2-5 of the module docstring for one period: torques (7,), their tank-routed part (7,),
+    lambda, beta and the motion power P_m. J is the probe body Jacobian (6, 7), W the unscaled spring
+    wrench (6,) and V its energy, T the kinetic energy."""
+    n = dq.shape[0]
+    lam = 1.0
+    if energy_limit and T + V > max_energy and V > 0.0:                       # eq. 7
+        lam = min(max((max_energy - T) / V, 0.0), 1.0)
+    tau_spring = np.zeros(n)
+    for j in range(n):
+        for i in range(6):
+            tau_spring[j] += J[i, j] * lam * W[i]
+    damping_power = 0.0
+    spring_power = 0.0
+    for j in range(n):
+        damping_power += damping[j] * dq[j] * dq[j]
+        spring_power += tau_spring[j] * dq[j]
+    beta = 1.0
+    if power_limit and spring_power - damping_power > max_power and damping_power > 0.0:   # eq. 10
+        beta = (spring_power - max_power) / damping_power
+    tau = np.empty(n)
+    tau_tank = np.empty(n)
+    for j in range(n):
+        excess = min(q[j] - limit_lo[j], 0.0) + max(q[j] - limit_hi[j], 0.0)
+        tau_c = tau_spring[j] - beta * damping[j] * dq[j] + coriolis[j] - M_diag[j] * limit_k * excess
+        if tanks:                                                               # eqs. 13-14
+            H = max(tank[j], 0.0)
+            tau_o = tau_c if H > eps else tau_c * H / eps
+            bound = H / (max(dq_max[j], 2.0 * abs(dq[j])) * dt)
+            tau_o = min(max(tau_o, -bound), bound)
+        else:
+            tau_o = tau_c
+        g = gravity[j] if compensate_gravity else 0.0
+        tau[j] = min(max(tau_o + g, -tau_max[j]), tau_max[j])
+        tau_tank[j] = tau[j] - g
+    return tau, tau_tank, lam, beta, spring_power - beta * damping_power
 
 
 @dataclass(frozen=True)
@@ -128,6 +169,9 @@ class SaipController:
         self.damping = np.asarray(params.joint_damping_nms_per_rad, float)
         self._limit_lo = model.q_min + params.joint_limit_margin_rad
         self._limit_hi = model.q_max - params.joint_limit_margin_rad
+        # joint-limit springs of stiffness M_nn (2 pi f)^2: every joint's limit mode has the frequency f,
+        # well below the control rate, whatever the joint's inertia
+        self._limit_stiffness_per_inertia = (2 * np.pi * params.joint_limit_frequency_hz) ** 2
         self.state: SaipState | None = None
         self.tank_energy = np.full(7, params.tank_initial_energy_j)
         self.energy_delivered = np.zeros(7)   # cumulative tank outflow to the joints, J
@@ -142,12 +186,6 @@ class SaipController:
         self.tank_energy = np.full(7, self.params.tank_initial_energy_j)
         self.energy_delivered = np.zeros(7)
         self.energy_received = np.zeros(7)
-
-    def _limit_spring(self, q: np.ndarray, M: np.ndarray) -> np.ndarray:
-        """Torque of the joint-limit springs: stiffness M_nn (2 pi f)^2, so each joint's limit mode has the
-        same frequency f (well below the control rate) whatever its inertia."""
-        excess = np.minimum(q - self._limit_lo, 0.0) + np.maximum(q - self._limit_hi, 0.0)
-        return -np.diag(M) * (2 * np.pi * self.params.joint_limit_frequency_hz) ** 2 * excess
 
     def step(self, q: np.ndarray, base_T_desired: np.ndarray, time_s: float = 0.0) -> np.ndarray:
         """Joint torques (7,) N m to hold for the next period, from measured q (7,) rad and the desired
@@ -171,33 +209,14 @@ class SaipController:
         c = dyn.base_T_probe
         V, W = self.spring.potential_and_wrench(Rd @ c[:3, :3], Rd @ (c[:3, 3] - base_T_desired[:3, 3]))
         T = dyn.kinetic_energy
-        lam = 1.0
-        if p.energy_limit and T + V > p.max_energy_j and V > 0.0:
-            lam = min(max((p.max_energy_j - T) / V, 0.0), 1.0)
-        tau_spring = dyn.jacobian.T @ (lam * W)
-        damping_power = float(dq @ (self.damping * dq))
-        spring_power = float(tau_spring @ dq)
-        beta = 1.0
-        if p.power_limit and spring_power - damping_power > p.max_power_w and damping_power > 0.0:
-            beta = (spring_power - p.max_power_w) / damping_power
-        motion_power = spring_power - beta * damping_power
-        tau_c = tau_spring - beta * self.damping * dq + dyn.coriolis + self._limit_spring(q, dyn.M)
-        tau_tank = self._through_tanks(tau_c, dq) if p.tanks else tau_c
-        gravity = dyn.gravity if p.compensate_gravity else np.zeros(7)
-        tau = np.minimum(np.maximum(tau_tank + gravity, -self.model.tau_max), self.model.tau_max)
-        self._tau_tank = tau - gravity
+        tau, self._tau_tank, lam, beta, motion_power = _saip_law(
+            dyn.jacobian, W, V, T, dq, dyn.coriolis, dyn.gravity, np.diag(dyn.M).copy(), q, self.damping,
+            self._limit_lo, self._limit_hi, self._limit_stiffness_per_inertia, self.tank_energy,
+            p.tank_threshold_j, self.model.dq_max, dt, self.model.tau_max, p.energy_limit, p.max_energy_j,
+            p.power_limit, p.max_power_w, p.tanks, p.compensate_gravity)
         self.state = SaipState(
             time_s=time_s, kinetic_energy_j=T, spring_energy_j=lam * V, total_energy_j=T + lam * V,
             motion_power_w=motion_power, controller_power_w=motion_power + float(dyn.gravity @ dq),
             energy_scale=lam, damping_scale=beta, tank_energy_j=self.tank_energy.copy(), torque_nm=tau,
             velocity=dq, base_T_probe=dyn.base_T_probe, spring_wrench=lam * W)
         return tau
-
-    def _through_tanks(self, tau_c: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        """tau_o = -u s (eqs. 13-14), bounded so that one period at the velocity limit (or at twice the
-        current speed, if faster) cannot overdraw the tank."""
-        H = np.maximum(self.tank_energy, 0.0)
-        eps = self.params.tank_threshold_j
-        tau_o = np.where(H > eps, tau_c, tau_c * H / eps)
-        bound = H / (np.maximum(self.model.dq_max, 2.0 * np.abs(dq)) * self.params.control_period_s)
-        return np.minimum(np.maximum(tau_o, -bound), bound)
