@@ -35,7 +35,7 @@ from pipeline.params import param
 
 # Indentation stored for a line with no skin within reach ahead of its face (m).
 NO_SKIN_M = -1.0
-# Frames are recorded in these phases (the probe near or on the tissue).
+# Frames are acquired and recorded in these phases (the probe near or on the tissue).
 RECORDED_PHASES = (Phase.DESCEND, Phase.SETTLE, Phase.SCAN, Phase.LIFT)
 
 
@@ -48,10 +48,12 @@ class ScanParams:
     tracking_noise_rad: float = param(5e-4, lo=0.0, hi=0.1, doc="std of the tracked probe rotation per axis, rad")
     start_clearance_m: float = param(0.05, lo=0.0, hi=0.5,
                                      doc="the robot starts this far behind the hover pose along the probe axis, m")
-    contact_confidence: float = param(0.2, lo=0.0, hi=1.0, doc="top-section mean confidence below which contact is lost")
+    contact_confidence: float = param(0.6, lo=0.0, hi=1.0,
+                                      doc="top-section mean confidence below which contact is lost (air ~0.47)")
     contact_timeout_s: float = param(1.5, lo=0.05, hi=60.0, doc="servo on: lost contact at the bound this long stops, s")
     image_timeout_s: float = param(0.5, lo=0.05, hi=60.0, doc="no live image this long stops the scan, s")
     black_level: int = param(8, lo=0, hi=254, doc="a frame whose brightest pixel is <= this is black")
+    final_hold_s: float = param(0.5, lo=0.0, hi=60.0, doc="hold the start pose this long after retracting, s")
 
 
 @dataclass
@@ -126,7 +128,7 @@ class ClosedLoopScan:
         fri, controller = session.fri, session.controller
         period = session.control_period_s
         image_period = 1.0 / p.image_rate_hz
-        ticks = np.arange(0.0, self.trajectory.duration_s + period / 2, period)
+        ticks = np.arange(0.0, self.trajectory.duration_s + p.final_hold_s + period / 2, period)
         phases, refs, s_ref = self.trajectory.sample(ticks)
         limit = ticks[-1] if max_duration_s is None else min(max_duration_s, ticks[-1])
         self._stop_reason = "completed"
@@ -154,20 +156,19 @@ class ClosedLoopScan:
             tau = controller.step(measurement.q, base_T_vs, t)
             if on_control is not None:
                 on_control(session.control_row(measurement, base_T_vs))
-            if t + 1e-9 >= next_image and phase != Phase.DONE:
-                next_image += image_period
+            if t + 1e-9 >= next_image and phase in RECORDED_PHASES:
+                next_image = next_image + image_period if next_image + image_period > t else t + image_period
                 frame = self._image(t, phase, s_ref[k], measurement.q, base_T_ref, base_T_vs, phantom_now)
-                if phase in RECORDED_PHASES:
-                    n_frames += 1
-                    if on_frame is not None:
-                        on_frame(frame)
+                n_frames += 1
+                if on_frame is not None:
+                    on_frame(frame)
                 if phase == Phase.SCAN:
                     self._collect(frame)
                     reason = self._stop_check(t, frame)
                     if reason is not None:
                         self._stop_reason = reason
                         exit_ = ExitTrajectory(base_T_vs, self.trajectory.base_T_start, t, self.trajectory.params)
-                        tail = np.arange(t + period, exit_.end_s + period / 2, period)
+                        tail = np.arange(t + period, exit_.end_s + p.final_hold_s + period / 2, period)
                         new_phases, new_refs, _ = exit_.sample(tail)
                         ticks = np.concatenate([ticks[:k + 1], tail])
                         phases = np.concatenate([phases[:k + 1], new_phases])

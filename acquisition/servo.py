@@ -41,7 +41,7 @@ class ServoParams:
 
     enabled: bool = param(True, doc="adjust the reference with the confidence-map servo")
     controller: str = param("pd", choices=("pd", "pd_ff"), doc="the paper's PD, or PD + planned-surface feed-forward")
-    c_set: float = param(0.85, lo=0.0, hi=1.0, doc="set point of the top section's mean confidence")
+    c_set: float = param(0.9, lo=0.0, hi=1.0, doc="set point of the top section's mean confidence")
     top_section_depth_m: float = param(0.025, lo=0.001, hi=0.05, doc="depth of the top section P (skin, fat), m")
     kp_z: float = param(0.02, lo=0.0, hi=1.0, doc="z rate per unit confidence error, m/s")
     kd_z: float = param(0.0005, lo=0.0, hi=1.0, doc="z rate per unit confidence-error rate, m")
