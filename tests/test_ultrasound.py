@@ -117,6 +117,14 @@ def test_speckle_is_fixed_in_tissue_coordinates(fat_block):
     # Moving the probe one line pitch along the array moves the same speckle one column.
     assert correlation(b[:, 1:-2], a[:, 2:-1]) > 0.9
     assert correlation(b, a) < 0.5
+    # Turned 180 deg about the beam, the probe sees the same tissue mirrored (noise off to compare exactly).
+    quiet = UltrasoundSimulator(fat_block.tissue, PROBE, UltrasoundParams(noise_db=-200.0), speckle_seed=7)
+    straight = probe_pose(SKIN_Z + 0.001)
+    straight[1, 3] += 0.123e-3  # off a scatterer-cell boundary, where a rounding error picks the neighbour
+    turned = straight.copy()
+    turned[:3, :3] = turned[:3, :3] @ se3.rotation_about(np.array([0.0, 0.0, 1.0]), np.pi)
+    straight, mirrored = image(quiet, straight), image(quiet, turned)
+    assert np.mean(np.abs(straight.astype(int) - mirrored[:, ::-1]) <= 1) > 0.99
 
 
 def test_scatterer_field_statistics():
@@ -191,6 +199,24 @@ def test_bone_shadow_without_confidence(inclusion_block):
     centre = rows_between(0.0185, 0.0215)
     assert img[centre][:, cyst].mean() < 0.3 * img[centre][:, beside].mean()
     assert img[below][:, cyst].mean() > img[below][:, beside].mean()
+
+
+@pytest.mark.parametrize("tgc_db_cm_mhz", [0.5, 1.0])
+def test_depth_slope_is_attenuation_minus_tgc(fat_block, tgc_db_cm_mhz):
+    # Fat at 0.6 dB/cm/MHz, round trip, over the path c_fat / c0 per displayed cm, less the TGC slope,
+    # in grey levels per displayed cm (255 levels per dynamic range). Row medians: robust to speckle.
+    params = UltrasoundParams(tgc_db_cm_mhz=tgc_db_cm_mhz)
+    sim = UltrasoundSimulator(fat_block.tissue, PROBE, params, speckle_seed=7)
+    fat, p, f_mhz = default_tissue_properties()["fat"], sim.params, PROBE.center_frequency_hz / 1e6
+    net_db_per_cm = (2 * fat.attenuation_db_cm_mhz * f_mhz * fat.speed_m_s / p.assumed_speed_m_s
+                     - 2 * tgc_db_cm_mhz * f_mhz)
+    expected = -net_db_per_cm * 255.0 / p.dynamic_range_db
+    frames = [image(sim, probe_pose(SKIN_Z + 0.001, x=x), seed=i) for i, x in enumerate(np.linspace(-0.01, 0.01, 5))]
+    profile = np.mean([np.median(f, axis=1) for f in frames], axis=0)
+    z_cm = PROBE.row_z_m() * 100
+    fat_rows = (z_cm > 0.6) & (z_cm < 4.0)
+    slope = np.polyfit(z_cm[fat_rows], profile[fat_rows], 1)[0]
+    assert slope == pytest.approx(expected, abs=0.8)
 
 
 def test_in_air_reverberation_bands_decay_to_the_noise_floor(fat_block):
