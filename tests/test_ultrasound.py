@@ -211,7 +211,8 @@ def test_depth_slope_is_attenuation_minus_tgc(fat_block, tgc_db_cm_mhz):
     net_db_per_cm = (2 * fat.attenuation_db_cm_mhz * f_mhz * fat.speed_m_s / p.assumed_speed_m_s
                      - 2 * tgc_db_cm_mhz * f_mhz)
     expected = -net_db_per_cm * 255.0 / p.dynamic_range_db
-    frames = [image(sim, probe_pose(SKIN_Z + 0.001, x=x), seed=i) for i, x in enumerate(np.linspace(-0.01, 0.01, 5))]
+    offsets = np.linspace(-0.01, 0.01, 5)
+    frames = [image(sim, probe_pose(SKIN_Z + 0.001, x=x), seed=i) for i, x in enumerate(offsets)]
     profile = np.mean([np.median(f, axis=1) for f in frames], axis=0)
     z_cm = PROBE.row_z_m() * 100
     fat_rows = (z_cm > 0.6) & (z_cm < 4.0)
