@@ -3,17 +3,24 @@
 Each case runs ``rbus reconstruct --input SpinePhantomFreehand.igs.mha --plus-config CONFIG --out vol.h5
 --export vol.mha`` in-process and compares the export with PLUS's reference volume: same extent, origin
 (the reference stores 6 significant digits) and spacing, and at least 99.9 % of the voxels within 2 grey
-levels (PLUS's own regression tolerance). Skipped when ../shared/plus-reference is absent.
+levels (PLUS's own regression tolerance). Also the withheld-frames test on these real frames.
+Skipped when ../shared/plus-reference is absent.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.ndimage import map_coordinates
 
 from pipeline.cli import main
 from pipeline.store.volume import read_volume
+from reconstruction import compounding
 from reconstruction.export import read_volume_image
+from reconstruction.hole_filling import fill_holes
+from reconstruction.plus_config import HoleFillingElement, read_plus_config
+from reconstruction.tracked_frames import load_tracked_frames
+from reconstruction.volume_extent import grid_from_frames
 
 CASES = {  # name -> (config, reference volume)
     case: (f"Config_VolumeReconstruction_{config}.xml", f"VolumeReconstructorTest{case.replace('_', '')}volumeRef.mha")
@@ -75,3 +82,36 @@ def test_float_arithmetic_differs_from_plus_only_where_plus_rounds(plus_referenc
     with capsys.disabled():
         print(f"\nfloat arithmetic vs PLUS NN_LATE: {within:.4f} % within 2, max difference {worst}")
     assert within > 98.0
+
+
+def test_withheld_frames_on_plus_data(plus_reference, capsys):
+    """Real frames: withhold every 2nd of the 21 (about 3 mm gaps), reconstruct the rest (float arithmetic),
+    compare with the withheld frames' pixels (every 4th row and column) where the volume is known."""
+    config = read_plus_config(plus_reference / CASES["NN_MEAN"][0])
+    frames = load_tracked_frames(plus_reference / "SpinePhantomFreehand.igs.mha", config)
+    withheld = np.arange(frames.n_frames) % 2 == 1
+    grid = grid_from_frames(frames.base_T_pixel, frames.frame_ok, frames.images.shape[1:], (5e-4,) * 3)
+    voxel_T_pixel = grid.voxel_T_base() @ frames.base_T_pixel
+    rows, cols = np.mgrid[0:frames.images.shape[1]:4, 0:frames.images.shape[2]:4]
+    pixels = np.stack([cols.ravel(), rows.ravel(), np.zeros(rows.size), np.ones(rows.size)])
+    coords = np.concatenate([(m[:3] @ pixels)[::-1] for m in voxel_T_pixel[withheld]], axis=1)
+    expected = np.concatenate([img[rows, cols].ravel() for img in frames.images[withheld]]).astype(float)
+    elements = {"STICK": HoleFillingElement(type="STICK", stick_length_limit=9),
+                "NEAREST_NEIGHBOR": HoleFillingElement(type="NEAREST_NEIGHBOR", size=5),
+                "GAUSSIAN": HoleFillingElement(type="GAUSSIAN", size=5, stdev=1.0),
+                "DISTANCE_WEIGHT_INVERSE": HoleFillingElement(type="DISTANCE_WEIGHT_INVERSE", size=5)}
+    lines = []
+    for interpolation in ("nearest", "linear"):
+        acc = compounding.paste_frames(frames.images, voxel_T_pixel, frames.frame_ok & ~withheld,
+                                       np.ones(frames.images.shape[1:], np.uint8), grid.shape, interpolation)
+        data, weight = compounding.finish(acc)
+        for name, element in elements.items():
+            filled, done = fill_holes(data, weight > 0, (element,))
+            covered = map_coordinates(((weight > 0) | done).astype(float), coords, order=1) > 0.999
+            sampled = map_coordinates(filled, coords, order=1)
+            rms = float(np.sqrt(np.mean((sampled - expected)[covered] ** 2)))
+            lines.append(f"  {interpolation}_mean {name:24s} RMS {rms:5.1f} grey levels, {covered.mean():.2f} covered")
+            if name == "STICK":
+                assert covered.mean() > 0.95 and rms < 30
+    with capsys.disabled():
+        print("\nPLUS data, every 2nd frame withheld:\n" + "\n".join(lines))
