@@ -1,0 +1,236 @@
+"""Key figures of each stage of a run, computed from the run folder's files only.
+
+One function per stage turns that stage's output into a flat dict of numbers (SI units inside, the
+keys say the unit: ``_m``, ``_s``, ``_n``, ``_j``, ``_w``, ``_rad``): the report prints them and the
+golden regression tests compare them. :func:`run_summary` reads a whole run folder; a stage whose file
+is absent is ``None``, a stage whose file cannot be read carries the reason under ``"error"``.
+
+Coverage (:func:`tissue_coverage`) is the fraction of the breast tissue volume that the reconstruction
+covers: the tissue model's voxels of breast tissue (every label but air, gel, muscle and bone, below
+the bed-hole plane z = 0 of the phantom frame), placed at the TRUE ``base_T_phantom`` (scan.h5
+``/ground_truth``), that fall into a voxel the compounding hit.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from acquisition.tissue import LABEL, TissueModel
+from acquisition.trajectory import Phase
+from pipeline import se3
+from pipeline.store import StoreError
+from pipeline.store.plan import Plan, read_plan
+from pipeline.store.scan import Scan, read_scan
+from pipeline.store.volume import Volume, read_volume
+
+PLAN_FILE, SCAN_FILE, VOLUME_FILE, REGISTRATION_FILE = "plan.h5", "scan.h5", "volume.h5", "registration.json"
+STAGE_FILES = {"plan": PLAN_FILE, "scan": SCAN_FILE, "reconstruct": VOLUME_FILE, "register": REGISTRATION_FILE}
+# Labels that are not breast tissue: the chest wall (muscle, bone) above the breast, air and coupling gel.
+NOT_BREAST = tuple(LABEL[name] for name in ("air", "gel", "muscle", "bone"))
+_TISSUE_SLAB_VOXELS = 2_000_000   # coverage: tissue voxels mapped into the volume per batch
+
+
+def plan_figures(plan: Plan) -> dict:
+    """Waypoints, passes, path length, tilt and height ranges of a plan.
+
+    Tilt is the angle between the probe axis (z, into tissue) and the planning ray direction; height
+    is the waypoint position along the ray direction; both in the phantom frame.
+    """
+    ray = np.asarray(plan.path_params.get("ray_direction", (0.0, 0.0, 1.0)), float)
+    ray = ray / np.linalg.norm(ray)
+    z_axes = plan.phantom_T_probe[:, :3, 2]
+    tilt = np.arccos(np.clip(z_axes @ ray, -1.0, 1.0))
+    height = plan.phantom_T_probe[:, :3, 3] @ ray
+    positions = plan.base_T_probe[:, :3, 3]
+    same_pass = np.diff(plan.segment) == 0
+    chord = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    return {"path_kind": plan.path_kind, "variant": int(plan.variant), "surface": plan.surface_name,
+            "waypoints": len(plan), "passes": int(len(np.unique(plan.segment))),
+            "path_length_m": float(plan.s[-1] - plan.s[0]),
+            "polyline_length_m": float(chord[same_pass].sum()), "rays_missed": int(plan.rays_missed),
+            "tilt_min_rad": float(tilt.min()), "tilt_max_rad": float(tilt.max()),
+            "height_min_m": float(height.min()), "height_max_m": float(height.max())}
+
+
+def scan_config(scan: Scan) -> dict:
+    """The run config the scan was simulated with (its ``@config`` attribute), or {}."""
+    text = scan.attrs.get("config")
+    return json.loads(text) if isinstance(text, str) else {}
+
+
+def scan_phase_mask(scan: Scan) -> np.ndarray:
+    """Frames of the SCAN phase (the path itself); every frame when phases were not recorded. (N,) bool."""
+    phase = scan.frames.get("phase")
+    return np.ones(scan.n_frames, bool) if phase is None else np.asarray(phase).astype(int) == int(Phase.SCAN)
+
+
+def scan_figures(scan: Scan) -> dict:
+    """Frames, duration, confidence, contact and force, energy/power peaks against the limits the scan
+    ran with, lambda/beta activity and the lowest tank level.
+
+    Averages are over SCAN-phase frames (``*_scan``); maxima over every recorded frame or control row.
+    A frame is in contact when its contact force is positive. lambda is active below 1 (energy limit),
+    beta above 1 (power limit).
+    """
+    frames, control = scan.frames, scan.control
+    in_scan = scan_phase_mask(scan)
+    saip = scan_config(scan).get("saip", {})
+    times = control["time"] if "time" in control and len(control["time"]) else frames["time"]
+    out = {"frames": scan.n_frames, "frames_scan": int(in_scan.sum()), "complete": bool(scan.complete),
+           "stop_reason": str(scan.attrs.get("stop_reason", "")), "duration_s": float(times[-1] - times[0]),
+           "control_rows": int(len(control.get("time", ())))}
+    if "c_mean" in frames and in_scan.any():
+        out["mean_confidence_scan"] = float(np.mean(frames["c_mean"][in_scan]))
+    if "contact_force_n" in frames:
+        force = np.asarray(frames["contact_force_n"], float)
+        touching = in_scan & (force > 0.0)
+        out["contact_fraction_scan"] = float(touching.sum() / max(1, in_scan.sum()))
+        out["force_mean_scan_n"] = float(force[touching].mean()) if touching.any() else 0.0
+        out["force_max_n"] = float(force.max())
+    if "contact_fraction" in frames and in_scan.any():
+        out["coupled_lines_scan"] = float(np.mean(frames["contact_fraction"][in_scan]))
+    for key, field, limit in (("energy_max_j", "total_energy_j", "max_energy_j"),
+                              ("power_max_w", "motion_power_w", "max_power_w")):
+        if field in control and len(control[field]):
+            out[key] = float(np.max(control[field]))
+            if limit in saip:
+                out[key.replace("_max_", "_limit_")] = float(saip[limit])
+    if "lambda" in control and len(control["lambda"]):
+        out["lambda_active_fraction"] = float(np.mean(control["lambda"] < 1.0 - 1e-9))
+        out["lambda_min"] = float(np.min(control["lambda"]))
+    if "beta" in control and len(control["beta"]):
+        out["beta_active_fraction"] = float(np.mean(control["beta"] > 1.0 + 1e-9))
+        out["beta_max"] = float(np.max(control["beta"]))
+    if "tank_energy_j" in control and len(control["tank_energy_j"]):
+        out["tank_min_j"] = float(np.min(control["tank_energy_j"]))
+        if "tank_threshold_j" in saip:
+            out["tank_threshold_j"] = float(saip["tank_threshold_j"])
+    return out
+
+
+def breast_mask(tissue: TissueModel) -> np.ndarray:
+    """Breast-tissue voxels of a tissue model (see the module docstring). (Z, Y, X) bool."""
+    below = tissue.origin_m[2] + np.arange(tissue.labels.shape[0]) * tissue.spacing_m[2] < 0.0
+    return ~np.isin(tissue.labels, NOT_BREAST) & below[:, None, None]
+
+
+def tissue_coverage(volume: Volume, tissue: TissueModel, base_T_phantom: np.ndarray) -> dict:
+    """Fraction of the breast tissue voxels (at the true pose ``base_T_phantom``) inside the volume's hit
+    mask, and inside hit-or-filled voxels; tissue voxel centres go to the nearest volume voxel.
+
+    Returns ``{"tissue_voxels", "tissue_volume_m3", "coverage", "coverage_with_filled"}``.
+    """
+    base_T_phantom = se3.check_rigid(base_T_phantom, "true base_T_phantom")
+    tissue_kji = np.argwhere(breast_mask(tissue))
+    volume_T_phantom = se3.inv(volume.base_T_volume) @ base_T_phantom
+    shape_xyz = np.array(volume.data.shape[::-1])
+    known = volume.mask | (volume.filled if volume.filled is not None else False)
+    hit = filled_or_hit = 0
+    for start in range(0, len(tissue_kji), _TISSUE_SLAB_VOXELS):
+        kji = tissue_kji[start:start + _TISSUE_SLAB_VOXELS]
+        phantom_m = tissue.origin_m + kji[:, ::-1] * tissue.spacing_m
+        ijk = np.rint(se3.apply(volume_T_phantom, phantom_m) / volume.spacing_m).astype(np.int64)
+        inside = np.all((ijk >= 0) & (ijk < shape_xyz), axis=1)
+        i, j, k = ijk[inside].T
+        hit += int(volume.mask[k, j, i].sum())
+        filled_or_hit += int(known[k, j, i].sum())
+    n = len(tissue_kji)
+    return {"tissue_voxels": n, "tissue_volume_m3": float(n * np.prod(tissue.spacing_m)),
+            "coverage": hit / n if n else 0.0, "coverage_with_filled": filled_or_hit / n if n else 0.0}
+
+
+def volume_figures(volume: Volume) -> dict:
+    """Size, spacing, hit and filled fractions, mean intensity over the hit voxels."""
+    filled = volume.filled if volume.filled is not None else np.zeros(volume.data.shape, bool)
+    unhit = int((~volume.mask).sum())
+    nz, ny, nx = volume.data.shape
+    return {"method": volume.method, "voxels_xyz": [nx, ny, nz], "spacing_m": [float(v) for v in volume.spacing_m],
+            "extent_m": [float(n * s) for n, s in zip((nx, ny, nz), volume.spacing_m)],
+            "frames_used": volume.parameters.get("frames_used"), "frames_total": volume.parameters.get("frames_total"),
+            "hit_fraction": float(volume.mask.mean()), "filled_fraction": float(filled.mean()),
+            "holes_filled_voxels": int(filled.sum()),
+            "holes_filled_of_unhit": float(filled.sum() / unhit) if unhit else 0.0,
+            "mean_intensity_hit": float(volume.data[volume.mask].mean()) if volume.mask.any() else 0.0}
+
+
+def registration_figures(doc: dict) -> dict:
+    """The registration's status, errors against truth, TRE and under-constrained directions
+    (from ``registration.json``; lengths converted back to metres, angles to radians)."""
+    out = {"status": doc.get("status", ""), "start": doc.get("start", ""),
+           "contact_points": doc.get("contact_points", {}).get("n"),
+           "icp_inlier_rmse_m": 1e-3 * doc["icp"]["inlier_rmse_mm"] if "icp" in doc else None,
+           "free_directions": [d.get("description", "") for d in
+                               doc.get("observability", {}).get("free_directions", [])]}
+    for key in ("pose_error", "initial_pose_error", "correction"):
+        if key in doc:
+            out[f"{key}_translation_m"] = 1e-3 * doc[key]["translation_mm"]
+            out[f"{key}_rotation_rad"] = np.deg2rad(doc[key]["rotation_deg"])
+    if "surface_distance_after" in doc:
+        out["surface_distance_after_mean_m"] = 1e-3 * doc["surface_distance_after"]["mean_mm"]
+    if "tre_mm" in doc:
+        out["tre_m"] = {name: 1e-3 * v["tre_mm"] for name, v in doc["tre_mm"].items()}
+    if "success" in doc:
+        out["success"] = bool(doc["success"])
+    return out
+
+
+def read_registration(path: str | Path) -> dict:
+    """``registration.json`` as a dict; a malformed file is a StoreError."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise StoreError(f"{path} is not readable JSON ({exc}); rerun `rbus register`") from exc
+    if not str(doc.get("schema", "")).startswith("rbus.registration/"):
+        raise StoreError(f"{path} is not an rbus registration file (schema {doc.get('schema')!r})")
+    return doc
+
+
+def stage_figures(out_dir: str | Path, stage: str, tissue: TissueModel | None = None) -> dict | None:
+    """Key figures of one stage (a key of :data:`STAGE_FILES`) from its file in ``out_dir``: a dict,
+    None when the file is absent, ``{"error": reason}`` when it cannot be read. Coverage needs the
+    tissue model the scan simulated: ``tissue``, else the one the scan's ``@config`` names."""
+    out_dir = Path(out_dir)
+    path = out_dir / STAGE_FILES[stage]
+    if not path.is_file():
+        return None
+    try:
+        if stage == "plan":
+            return plan_figures(read_plan(path))
+        if stage == "scan":
+            return scan_figures(read_scan(path))
+        if stage == "reconstruct":
+            volume = read_volume(path)
+            return {**volume_figures(volume), **_coverage_or_reason(volume, out_dir / SCAN_FILE, tissue)}
+        return registration_figures(read_registration(path))
+    except (StoreError, OSError, KeyError) as exc:
+        return {"error": f"{type(exc).__name__}: {exc}"}
+
+
+def run_summary(out_dir: str | Path, tissue: TissueModel | None = None) -> dict:
+    """:func:`stage_figures` of every stage of the run in ``out_dir``: stage -> dict or None."""
+    return {stage: stage_figures(out_dir, stage, tissue) for stage in STAGE_FILES}
+
+
+def _coverage_or_reason(volume: Volume, scan_path: Path, tissue: TissueModel | None) -> dict:
+    try:
+        scan = read_scan(scan_path, with_ground_truth=True)
+    except StoreError as exc:
+        return {"coverage_unavailable": f"the true phantom pose is unknown: {exc}"}
+    truth = scan.ground_truth.get("base_T_phantom")
+    if truth is None:
+        return {"coverage_unavailable": "scan.h5 has no /ground_truth/base_T_phantom (not a simulation)"}
+    if tissue is None:
+        config = scan_config(scan)
+        if not config:
+            return {"coverage_unavailable": "scan.h5 names no simulation @config: its tissue model is unknown"}
+        from acquisition.tissue_models import load_tissue_model
+        from pipeline.config import RunConfig
+        from pipeline.params import build
+        try:
+            tissue = load_tissue_model(build(RunConfig, config, f"{scan.path} @config"))
+        except ValueError as exc:
+            return {"coverage_unavailable": f"the tissue model of the scan's @config cannot be built: {exc}"}
+    return tissue_coverage(volume, tissue, truth)
