@@ -20,7 +20,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from acquisition.trajectory import Phase  # noqa: E402
 from pipeline import summary  # noqa: E402
 from pipeline.params import to_dict  # noqa: E402
 from pipeline.store.plan import read_plan  # noqa: E402
