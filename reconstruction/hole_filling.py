@@ -68,60 +68,68 @@ def _sticks(data, known, todo, length_limit, sticks_to_use, plus, out, done):
     ns = STICKS.shape[0]
     values = np.zeros(ns)
     weights = np.zeros(ns)
+    fwd = np.zeros(ns, np.int64)
+    fwd_reach = np.zeros(ns, np.int64)
     offsets = np.empty(ns, np.int64)
     norms = np.empty(ns)
     for s in range(ns):
         offsets[s] = (STICKS[s, 2] * ny + STICKS[s, 1]) * nx + STICKS[s, 0]
         norms[s] = math.sqrt(STICKS[s, 0] ** 2 + STICKS[s, 1] ** 2 + STICKS[s, 2] ** 2)
+    extra = 1 if plus else 0  # PLUS counts a stick of f + r steps as f + r + 1 long
     for z in range(nz):
         for y in range(ny):
             for x in range(nx):
                 if not todo[z, y, x]:
                     continue
                 p = (z * ny + y) * nx + x
-                shortest = np.inf  # shortest complete stick so far (steps * norm)
                 for s in range(ns):
-                    sx, sy, sz = STICKS[s, 0], STICKS[s, 1], STICKS[s, 2]
-                    off = offsets[s]
                     weights[s] = 0.0
-                    # with one stick to use, a stick longer than the shortest so far cannot win: search
-                    # only up to the total length that could tie it (steps = fwd + rvs (+1 in PLUS's count))
-                    longest = length_limit - 1
-                    if sticks_to_use == 1 and shortest < np.inf:
-                        longest = min(longest, int(shortest / norms[s] + 1e-9) - (2 if plus else 1))
-                    reach = _steps(z, sz, nz, _steps(y, sy, ny, _steps(x, sx, nx, longest)))
-                    fwd = 0
-                    q = p
-                    for j in range(1, reach + 1):
-                        q += off
-                        if k[q]:
-                            fwd = j
-                            break
-                    if fwd == 0:
-                        continue
-                    fval = d[q]
-                    back = min(length_limit - 1, longest + 1) - fwd
-                    reach = _steps(z, -sz, nz, _steps(y, -sy, ny, _steps(x, -sx, nx, back)))
-                    rvs = 0
-                    q = p
-                    for j in range(1, reach + 1):
-                        q -= off
-                        if k[q]:
-                            rvs = j
-                            break
-                    if rvs == 0:
-                        continue
-                    rval = d[q]
-                    if plus:
-                        total = fwd + rvs + 1.0
-                        wf = (rvs + 1) / total
-                        values[s] = math.floor((1.0 - wf) * rval + wf * fval)
-                    else:
-                        total = float(fwd + rvs)
-                        wf = rvs / total
-                        values[s] = (1.0 - wf) * rval + wf * fval
-                    weights[s] = 1.0 / (total * norms[s])
-                    shortest = min(shortest, total * norms[s])
+                    fwd[s] = 0
+                    fwd_reach[s] = _steps(z, STICKS[s, 2], nz, _steps(y, STICKS[s, 1], ny,
+                                                                       _steps(x, STICKS[s, 0], nx, length_limit - 1)))
+                # Forward searches advance one step at a time in all directions, so short sticks complete
+                # first; with one stick to use, a direction whose stick would already be longer than the
+                # shortest complete one (steps * norm) cannot win and stops searching.
+                shortest = np.inf
+                for j in range(1, length_limit):
+                    searching = False
+                    for s in range(ns):
+                        if fwd[s] != 0 or j > fwd_reach[s]:
+                            continue
+                        if sticks_to_use == 1 and (j + 1 + extra) * norms[s] > shortest * (1 + 1e-12):
+                            continue
+                        searching = True
+                        q = p + j * offsets[s]
+                        if not k[q]:
+                            continue
+                        fwd[s] = j
+                        back = length_limit - 1 - j
+                        if sticks_to_use == 1 and shortest < np.inf:
+                            back = min(back, int(shortest / norms[s] * (1 + 1e-12)) - extra - j)
+                        sx, sy, sz = STICKS[s, 0], STICKS[s, 1], STICKS[s, 2]
+                        reach = _steps(z, -sz, nz, _steps(y, -sy, ny, _steps(x, -sx, nx, back)))
+                        r = 0
+                        q2 = p
+                        for i in range(1, reach + 1):
+                            q2 -= offsets[s]
+                            if k[q2]:
+                                r = i
+                                break
+                        if r == 0:
+                            continue
+                        fval, rval = d[q], d[q2]
+                        if plus:
+                            total = j + r + 1.0
+                            wf = (r + 1) / total
+                            values[s] = math.floor((1.0 - wf) * rval + wf * fval)
+                        else:
+                            total = float(j + r)
+                            wf = r / total
+                            values[s] = (1.0 - wf) * rval + wf * fval
+                        weights[s] = 1.0 / (total * norms[s])
+                        shortest = min(shortest, total * norms[s])
+                    if not searching:
+                        break
                 used = 0
                 sum_v = 0.0
                 sum_w = 0.0
