@@ -4,9 +4,11 @@ Sample points on the probe face (one row across the elevation under each scan li
 :meth:`acquisition.probe.ProbeParams.face_points_m`) are tested against the tissue skin mesh. Each point's
 penetration ``delta_i`` is its depth below the surface, from the nearest surface point and its outward
 normal (open3d ``RaycastingScene.compute_closest_points``, Embree). The nearest points are re-queried when
-a face point has moved more than ``requery_distance_m`` relative to the tissue since the last query; in
+a face point has moved more than ``requery_distance_m`` along the surface since the last query; in
 between, the penetration is measured against the tangent plane at the cached nearest point (exact on flat
-facets, error ~ d^2 / (2 r) on a surface of curvature radius r, i.e. < 0.01 mm at the defaults).
+facets and for motion along the normal; after a slide d on a surface of curvature radius r the error is
+~ d^2 / (2 r) on a smooth surface and ~ d e / r on facets of size e: 0.04-0.1 mm at the default 2 mm on a
+50-80 mm radius).
 
 Force (per point, on the probe):
 
@@ -47,9 +49,9 @@ class ContactParams:
     friction_velocity_m_per_s: float = param(1e-3, lo=1e-6, hi=0.1,
                                              doc="sliding speed below which friction is ramped to zero, m/s")
     elevation_points: int = param(3, lo=1, hi=16, doc="face sample points across the elevation per scan line")
-    requery_distance_m: float = param(1e-3, lo=0.0, hi=0.01,
-                                      doc="relative motion that triggers a new nearest-point query, m "
-                                          "(0: query at every evaluation)")
+    requery_distance_m: float = param(2e-3, lo=0.0, hi=0.01,
+                                      doc="motion along the surface that triggers a new nearest-point query, "
+                                          "m (0: query at every evaluation)")
     contact_ramp_m: float = param(2e-4, lo=1e-6, hi=0.005,
                                   doc="penetration over which a point counts fully into the contact area, m")
 
@@ -102,19 +104,19 @@ def flange_wrench(base_T_flange: np.ndarray, base_T_phantom: np.ndarray, base_T_
 
 @numba.njit(cache=True, fastmath=True)
 def _contact_kernel(points, R_probe, p_probe, w_base, v_base, R_phantom, p_phantom, nearest, normal, queried_at,
-                    coefficients):
-    """One contact evaluation, everything in scalar loops (it runs every physics step).
+                    coefficients, x, depth, wrench):
+    """One contact evaluation in a single pass over the face points (it runs every physics step).
 
     The probe pose (R_probe, p_probe) and velocity (w, v of its origin) are in the base frame, the tissue
-    pose (R_phantom, p_phantom) too. Returns the face points in the phantom frame (N, 3), their penetration
-    (N,), the wrench (force, moment about the probe origin) in base coordinates (6,), and False if a face
-    point has moved more than ``requery`` from where its nearest surface point was queried (then nothing
-    else is computed and the caller queries again).
+    pose (R_phantom, p_phantom) too. Fills the face points in the phantom frame ``x`` (N, 3), their
+    penetration ``depth`` (N,) and ``wrench`` (force, moment about the probe origin, base coordinates, (6,)).
+    Returns False if a face point has moved more than ``requery`` along the surface from where its nearest
+    surface point was queried (the caller then queries again and repeats). Every point force is proportional to the shared
+    punch stiffness k, which is known only after the pass, so the sums are taken for k = 1 and scaled.
     """
     requery, point_area, e_star, alpha, mu, v_slip, ramp = (coefficients[0], coefficients[1], coefficients[2],
                                                             coefficients[3], coefficients[4], coefficients[5],
                                                             coefficients[6])
-    n = points.shape[0]
     R = np.zeros((3, 3))                          # phantom_R_probe = R_phantom^T R_probe
     t = np.zeros(3)                               # the probe origin, the velocities: in the phantom frame
     v = np.zeros(3)
@@ -126,55 +128,49 @@ def _contact_kernel(points, R_probe, p_probe, w_base, v_base, R_phantom, p_phant
             w[a] += R_phantom[b, a] * w_base[b]
             for c in range(3):
                 R[a, b] += R_phantom[c, a] * R_probe[c, b]
-    x = np.empty((n, 3))
-    depth = np.zeros(n)
-    out = np.zeros(6)
     moved = 0.0
-    for i in range(n):
+    count = 0.0
+    f0 = f1 = f2 = m0 = m1 = m2 = 0.0
+    for i in range(points.shape[0]):
         for a in range(3):
             x[i, a] = R[a, 0] * points[i, 0] + R[a, 1] * points[i, 1] + R[a, 2] * points[i, 2] + t[a]
-            moved = max(moved, abs(x[i, a] - queried_at[i, a]))
-    if moved > requery:
-        return x, depth, out, False
-    count = 0.0
-    for i in range(n):
-        d = -((x[i, 0] - nearest[i, 0]) * normal[i, 0] + (x[i, 1] - nearest[i, 1]) * normal[i, 1]
-              + (x[i, 2] - nearest[i, 2]) * normal[i, 2])
-        if d > 0.0:
-            depth[i] = d
-            count += min(d / ramp, 1.0)
-    if count == 0.0:
-        return x, depth, out, True
-    radius = np.sqrt(count * point_area / np.pi)
-    k = 2.0 * e_star * radius / count
-    f = np.zeros(3)
-    m = np.zeros(3)
-    for i in range(n):
-        if depth[i] == 0.0:
-            continue
         nx, ny, nz = normal[i, 0], normal[i, 1], normal[i, 2]
+        # motion along the surface since the query (motion along the normal keeps the tangent plane exact)
+        sx, sy, sz = x[i, 0] - queried_at[i, 0], x[i, 1] - queried_at[i, 1], x[i, 2] - queried_at[i, 2]
+        sn = sx * nx + sy * ny + sz * nz
+        moved = max(moved, (sx - sn * nx) ** 2 + (sy - sn * ny) ** 2 + (sz - sn * nz) ** 2)
+        d = -((x[i, 0] - nearest[i, 0]) * nx + (x[i, 1] - nearest[i, 1]) * ny + (x[i, 2] - nearest[i, 2]) * nz)
+        if d <= 0.0:
+            depth[i] = 0.0
+            continue
+        depth[i] = d
+        count += min(d / ramp, 1.0)
         rx, ry, rz = x[i, 0] - t[0], x[i, 1] - t[1], x[i, 2] - t[2]
         ux = v[0] + w[1] * rz - w[2] * ry          # velocity of the face point relative to the tissue
         uy = v[1] + w[2] * rx - w[0] * rz
         uz = v[2] + w[0] * ry - w[1] * rx
         un = ux * nx + uy * ny + uz * nz
-        fn = k * depth[i] * (1.0 - 1.5 * alpha * un)
+        fn = d * (1.0 - 1.5 * alpha * un)          # Hunt-Crossley, per unit stiffness
         if fn <= 0.0:
             continue
         tx, ty, tz = ux - un * nx, uy - un * ny, uz - un * nz
         g = mu * fn / np.sqrt(tx * tx + ty * ty + tz * tz + v_slip * v_slip)
         fx, fy, fz = fn * nx - g * tx, fn * ny - g * ty, fn * nz - g * tz
-        f[0] += fx
-        f[1] += fy
-        f[2] += fz
-        m[0] += ry * fz - rz * fy
-        m[1] += rz * fx - rx * fz
-        m[2] += rx * fy - ry * fx
+        f0 += fx
+        f1 += fy
+        f2 += fz
+        m0 += ry * fz - rz * fy
+        m1 += rz * fx - rx * fz
+        m2 += rx * fy - ry * fx
+    if moved > requery * requery:
+        return False
+    k = 0.0
+    if count > 0.0:
+        k = 2.0 * e_star * np.sqrt(count * point_area / np.pi) / count   # flat punch shared by the points
     for a in range(3):
-        for b in range(3):
-            out[a] += R_phantom[a, b] * f[b]
-            out[3 + a] += R_phantom[a, b] * m[b]
-    return x, depth, out, True
+        wrench[a] = k * (R_phantom[a, 0] * f0 + R_phantom[a, 1] * f1 + R_phantom[a, 2] * f2)
+        wrench[3 + a] = k * (R_phantom[a, 0] * m0 + R_phantom[a, 1] * m1 + R_phantom[a, 2] * m2)
+    return True
 
 
 class TissueContact:
@@ -202,8 +198,11 @@ class TissueContact:
         self.face_points_shape = probe.face_points_m(params.elevation_points).shape[:2]
         self.face_points_m = probe.face_points_m(params.elevation_points).reshape(-1, 3)
         self.point_area_m2 = probe.aperture_m * probe.elevation_m / len(self.face_points_m)
-        self._queried_at = np.full_like(self.face_points_m, np.inf)
-        self._last = (np.zeros(len(self.face_points_m)), np.zeros(6), np.eye(3))
+        self._queried_at = np.full_like(self.face_points_m, 1e9)   # far away: the first call queries (finite: fastmath)
+        self._points = np.zeros_like(self.face_points_m)   # kernel outputs of the last evaluation
+        self._depth = np.zeros(len(self.face_points_m))
+        self._wrench = np.zeros(6)
+        self._last_R_phantom = np.eye(3)
         self._coefficients = np.array([params.requery_distance_m, self.point_area_m2, params.effective_modulus_pa,
                                        params.hunt_crossley_alpha_s_per_m, params.friction_coefficient,
                                        params.friction_velocity_m_per_s, params.contact_ramp_m])
@@ -224,23 +223,20 @@ class TissueContact:
         """Contact wrench (force, moment about the probe origin) in base coordinates (6,) for the probe at
         (base_R_probe (3, 3), base_p_probe (3,)) moving with angular velocity ``omega`` and origin velocity
         ``velocity`` (base frame, the tissue at rest) against the tissue at (base_R_phantom (3, 3),
-        base_p_phantom (3,)); all C-contiguous float64. The per-point penetration is kept for
-        :meth:`last_state`."""
-        for _ in range(2):  # the second pass runs after a fresh nearest-point query
-            points, depth, wrench, valid = _contact_kernel(
-                self.face_points_m, base_R_probe, base_p_probe, omega, velocity, base_R_phantom,
-                base_p_phantom, self._nearest, self._normal, self._queried_at, self._coefficients)
-            if valid:
-                break
-            self._query(points)
-        self._last = (depth, wrench, base_R_phantom)
-        return wrench
+        base_p_phantom (3,)); all C-contiguous float64. The returned array is overwritten by the next call;
+        the per-point penetration is kept for :meth:`last_state`."""
+        while not _contact_kernel(self.face_points_m, base_R_probe, base_p_probe, omega, velocity, base_R_phantom,
+                                  base_p_phantom, self._nearest, self._normal, self._queried_at,
+                                  self._coefficients, self._points, self._depth, self._wrench):
+            self._query(self._points.copy())
+        self._last_R_phantom = base_R_phantom
+        return self._wrench
 
     def last_state(self) -> ContactState:
         """The contact of the last evaluation, in the phantom frame."""
-        depth, wrench, base_R_phantom = self._last
-        return ContactState(depth.reshape(self.face_points_shape), base_R_phantom.T @ wrench[:3],
-                            base_R_phantom.T @ wrench[3:])
+        R = self._last_R_phantom.T
+        return ContactState(self._depth.reshape(self.face_points_shape).copy(), R @ self._wrench[:3],
+                            R @ self._wrench[3:])
 
     def evaluate(self, phantom_T_probe: np.ndarray, velocity_phantom: np.ndarray = np.zeros(6)) -> ContactState:
         """Contact at probe pose ``phantom_T_probe`` (4, 4) moving with ``velocity_phantom`` = (v, w) of the

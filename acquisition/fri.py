@@ -91,13 +91,15 @@ class MujocoRobot:
         body = scene.probe_body
         base_R_phantom = np.ascontiguousarray(scene.base_T_phantom[:3, :3])
         base_p_phantom = np.ascontiguousarray(scene.base_T_phantom[:3, 3])
+        # views into MuJoCo's buffers, valid for the whole period
+        R, p, wrench = d.xmat[body].reshape(3, 3), d.xpos[body], d.xfrc_applied[body]
+        omega, velocity = self._velocity[:3], self._velocity[3:]
+        contact, obj, vel = self.contact_model, mujoco.mjtObj.mjOBJ_BODY, mujoco.mj_objectVelocity
         for _ in range(self.steps_per_period):
-            if self.contact_model is not None:
+            if contact is not None:
                 # the probe body's centre of mass is its origin, so xfrc_applied is the wrench at the origin
-                mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, body, self._velocity, 0)
-                d.xfrc_applied[body] = self.contact_model.wrench_in_base(
-                    d.xmat[body].reshape(3, 3), d.xpos[body], self._velocity[:3], self._velocity[3:],
-                    base_R_phantom, base_p_phantom)
+                vel(m, d, obj, body, self._velocity, 0)
+                wrench[:] = contact.wrench_in_base(R, p, omega, velocity, base_R_phantom, base_p_phantom)
             mujoco.mj_step(m, d)
         if self.contact_model is not None:
             self.contact = self.contact_model.last_state()
