@@ -39,7 +39,7 @@ from pipeline.params import param
 
 
 @numba.njit(cache=True)
-def _saip_law(J, W, V, T, dq, coriolis, gravity, M_diag, q, damping, limit_lo, limit_hi, limit_k, tank, eps,
+def _saip_law(J, W, V, T, dq, coriolis, gravity, M, q, damping, limit_lo, limit_hi, limit_k, tank, eps,
               dq_max, dt, tau_max, energy_limit, max_energy, power_limit, max_power, tanks, compensate_gravity):
     """Steps 2-5 of the module docstring for one period: torques (7,), their tank-routed part (7,),
     lambda, beta and the motion power P_m. J is the probe body Jacobian (6, 7), W the unscaled spring
@@ -64,7 +64,7 @@ def _saip_law(J, W, V, T, dq, coriolis, gravity, M_diag, q, damping, limit_lo, l
     tau_tank = np.empty(n)
     for j in range(n):
         excess = min(q[j] - limit_lo[j], 0.0) + max(q[j] - limit_hi[j], 0.0)
-        tau_c = tau_spring[j] - beta * damping[j] * dq[j] + coriolis[j] - M_diag[j] * limit_k * excess
+        tau_c = tau_spring[j] - beta * damping[j] * dq[j] + coriolis[j] - M[j, j] * limit_k * excess
         if tanks:                                                               # eqs. 13-14
             H = max(tank[j], 0.0)
             tau_o = tau_c if H > eps else tau_c * H / eps
@@ -210,7 +210,7 @@ class SaipController:
         V, W = self.spring.potential_and_wrench(Rd @ c[:3, :3], Rd @ (c[:3, 3] - base_T_desired[:3, 3]))
         T = dyn.kinetic_energy
         tau, self._tau_tank, lam, beta, motion_power = _saip_law(
-            dyn.jacobian, W, V, T, dq, dyn.coriolis, dyn.gravity, np.diag(dyn.M).copy(), q, self.damping,
+            dyn.jacobian, W, V, T, dq, dyn.coriolis, dyn.gravity, dyn.M, q, self.damping,
             self._limit_lo, self._limit_hi, self._limit_stiffness_per_inertia, self.tank_energy,
             p.tank_threshold_j, self.model.dq_max, dt, self.model.tau_max, p.energy_limit, p.max_energy_j,
             p.power_limit, p.max_power_w, p.tanks, p.compensate_gravity)

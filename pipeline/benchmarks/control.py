@@ -2,7 +2,7 @@
 
 A 20 s scan-like motion: the probe starts at the home pose 10 mm below the skin of a spherical phantom
 (radius 0.3 m, 81,920 triangles, E = 20 kPa), is commanded 12 mm above its starting skin height (a
-~6 N press) and slides back and forth along base x (+-50 mm, up to 26 mm/s; the skin rises by up to
+3-4 N press) and slides back and forth along base x (+-50 mm, up to 26 mm/s; the skin rises by up to
 4 mm) and y (+-20 mm) while tilting +-5 deg about the array axis. The
 SAIP controller runs on pinocchio every 5 ms behind the FRI-like interface; MuJoCo steps at 1 ms and the
 probe-tissue contact (300 face points) is evaluated every physics step, from nearest surface points cached
@@ -11,6 +11,8 @@ per millimetre of motion (tangent planes between queries).
 The obvious alternative is the same loop with the nearest surface points queried from the mesh (open3d,
 Embree) at every physics step (``requery_distance_m = 0``). It is timed on the first 4 s (``quick``: 1 s);
 ``max_force_difference_n`` is the largest difference of the contact force between the two over that span.
+``realtime_factor`` is simulated over wall-clock time (the headline); ``realtime_factor_cpu`` uses the
+process's CPU time, which depends less on other load on a shared machine.
 """
 
 from __future__ import annotations
@@ -44,8 +46,9 @@ def scan_reference(home: np.ndarray, skin_z: float, t: float) -> np.ndarray:
     return T
 
 
-def simulate(seconds: float, contact_params: ContactParams) -> tuple[float, np.ndarray, int]:
-    """Run the loop for ``seconds`` of simulated time; wall time (s), contact force per period, queries."""
+def simulate(seconds: float, contact_params: ContactParams) -> tuple[float, float, np.ndarray, int]:
+    """Run the loop for ``seconds`` of simulated time; wall and CPU time (s), contact force per period (N),
+    number of nearest-point queries."""
     model = RobotModel()
     home = model.base_T_probe(HOME_Q)
     skin_z = home[2, 3] + 0.010
@@ -59,33 +62,36 @@ def simulate(seconds: float, contact_params: ContactParams) -> tuple[float, np.n
     controller.reset(robot.read().q)
     periods = int(round(seconds / params.control_period_s))
     forces = np.zeros(periods)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(periods):
         m = robot.read()
         robot.command(controller.step(m.q, scan_reference(home, skin_z, m.time_s), m.time_s))
         forces[k] = robot.contact.normal_force_n
-    return time.perf_counter() - t0, forces, contact.queries
+    return time.perf_counter() - t0, time.process_time() - c0, forces, contact.queries
 
 
 def run(repeat: int | None = None, quick: bool = False) -> dict:
     repeat = repeat or (1 if quick else 3)
     seconds, baseline_seconds = (2.0, 1.0) if quick else (20.0, 4.0)
     simulate(0.1, ContactParams())  # warm-up (numba kernels, open3d)
-    walls = []
+    walls, cpus = [], []
     for i in range(repeat):
-        wall, forces, queries = simulate(seconds, ContactParams())
+        wall, cpu, forces, queries = simulate(seconds, ContactParams())
         walls.append(wall)
+        cpus.append(cpu)
         note(f"run {i + 1}/{repeat}: {seconds:g} s simulated in {wall:.2f} s ({seconds / wall:.1f}x), "
              f"{queries} nearest-point queries")
-    wall = float(np.median(walls))
+    wall, cpu = float(np.median(walls)), float(np.median(cpus))
     ours_short = int(round(baseline_seconds / 0.005))
-    base_wall, base_forces, base_queries = simulate(baseline_seconds, ContactParams(requery_distance_m=0.0))
+    base_wall, base_cpu, base_forces, base_queries = simulate(baseline_seconds, ContactParams(requery_distance_m=0.0))
     note(f"baseline: {baseline_seconds:g} s simulated in {base_wall:.2f} s, {base_queries} queries")
     in_contact = forces[200:] > 0
     return {
         "realtime_factor": seconds / wall,
         "baseline_realtime_factor": baseline_seconds / base_wall,
         "speedup": (seconds / wall) / (baseline_seconds / base_wall),
+        "realtime_factor_cpu": seconds / cpu,
+        "baseline_realtime_factor_cpu": baseline_seconds / base_cpu,
         "simulated_s": seconds,
         "wall_s": wall,
         "control_period_s": 0.005,
