@@ -9,6 +9,7 @@ from the last finished stage, and a half-written output (no manifest) is never t
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -103,9 +104,26 @@ def run_stages(stages: list[Stage], config: RunConfig, out_dir: Path, force: boo
 
 
 def main_job() -> list[Stage]:
-    """The stages of ``rbus run``, in order."""
-    from pipeline.stages import plan
+    """The stages of ``rbus run``, in order: plan, scan, reconstruct (+ .mha/.nrrd), register, report."""
+    from pipeline import report
+    from pipeline.stages import plan, reconstruct, register, scan
 
+    def scan_stage(config: RunConfig, out_dir: Path) -> None:
+        scan.run(config, out_dir, force=True)  # the runner decided it must be redone
+
+    def reconstruct_stage(config: RunConfig, out_dir: Path) -> None:
+        reconstruct.run(config, out_dir, exports=(out_dir / "volume.mha", out_dir / "volume.nrrd"))
+
+    # The scan reads the plan through plan.h5 and depends on every section but the downstream stages'.
+    scan_sections = tuple(f.name for f in dataclasses.fields(RunConfig)
+                          if f.name not in ("seed", "plan", "experiment", "reconstruct", "register"))
     return [
         Stage("plan", plan.run, outputs=(plan.PLAN_FILE,), sections=("tissue", "plan", "placement")),
+        Stage("scan", scan_stage, outputs=(scan.SCAN_FILE,), inputs=(plan.PLAN_FILE,), sections=scan_sections),
+        Stage("reconstruct", reconstruct_stage, outputs=("volume.h5", "volume.mha", "volume.nrrd"),
+              inputs=(scan.SCAN_FILE,), sections=("reconstruct",)),
+        Stage("register", register.run, outputs=(register.REGISTRATION_FILE,),
+              inputs=(plan.PLAN_FILE, scan.SCAN_FILE, "volume.h5"), sections=("register", "tissue")),
+        Stage("report", lambda config, out_dir: report.write_report(out_dir, config), outputs=("report.md",),
+              inputs=(plan.PLAN_FILE, scan.SCAN_FILE, "volume.h5", register.REGISTRATION_FILE)),
     ]
