@@ -21,7 +21,8 @@ def model():
 
 def simulate(model, params, desired, seconds, disturbance=None, q0=HOME_Q, qvel0=None):
     """Run the controller in free space; ``desired(t)`` gives base_T_desired, ``disturbance(t)`` a wrench
-    (f, m) in world coordinates on the probe body. Returns the controller states and the measured q."""
+    (f, m) in world coordinates on the probe body. Returns the controller states, the measured q at each
+    step, the controller, and the true joint velocities at the end of each period."""
     scene = Scene(SceneParams())
     scene.reset(q0)
     if qvel0 is not None:
@@ -30,6 +31,7 @@ def simulate(model, params, desired, seconds, disturbance=None, q0=HOME_Q, qvel0
     controller = SaipController(model, params)
     controller.reset(robot.read().q)
     states, qs = [], []
+    qvels = []
     for k in range(int(round(seconds / params.control_period_s))):
         m = robot.read()
         tau = controller.step(m.q, desired(m.time_s), m.time_s)
@@ -38,7 +40,8 @@ def simulate(model, params, desired, seconds, disturbance=None, q0=HOME_Q, qvel0
         robot.command(tau)
         states.append(controller.state)
         qs.append(m.q)
-    return states, np.array(qs), controller
+        qvels.append(scene.data.qvel.copy())  # MuJoCo's true velocity at the end of the period
+    return states, np.array(qs), controller, np.array(qvels)
 
 
 def series(states, name):
@@ -75,7 +78,7 @@ def test_spring_wrench_is_the_gradient_of_its_energy():
 def test_without_limits_it_is_the_plain_impedance_law_and_converges(model):
     params = SaipParams(energy_limit=False, power_limit=False, tanks=False)
     target = HOME_POSE @ se3.make(se3.rotation_about([0, 1, 0], np.radians(8)), [0.03, -0.02, 0.02])
-    states, qs, _ = simulate(model, params, lambda t: target, 4.0)
+    states, qs, _, _ = simulate(model, params, lambda t: target, 4.0)
     assert np.all(series(states, "energy_scale") == 1.0) and np.all(series(states, "damping_scale") == 1.0)
     # the torque is J^T W - B dq + C dq + g, with the isotropic spring written out independently
     s, q = states[50], qs[50]
@@ -95,13 +98,20 @@ def test_without_limits_it_is_the_plain_impedance_law_and_converges(model):
 
 def test_energy_stays_below_emax_through_a_large_step(model):
     params = SaipParams()
-    states, _, controller = simulate(model, params, lambda t: BIG_STEP, 6.0)
+    states, qs, controller, qvels = simulate(model, params, lambda t: BIG_STEP, 6.0)
     energy = series(states, "total_energy_j")
     lam = series(states, "energy_scale")
     assert lam.min() < 0.1  # the limit was active: the unscaled spring holds ~10 J
-    assert energy.max() <= params.max_energy_j * (1 + 1e-9)
-    # and between control instants, from the true MuJoCo state, within integration tolerance
-    assert series(states, "kinetic_energy_j").max() < params.max_energy_j
+    assert energy.max() <= params.max_energy_j * (1 + 1e-9)  # as the controller computes it
+    # from MuJoCo's true state at the end of each period (the spring scaled by that period's lambda),
+    # within the integration tolerance of one 5 ms period
+    spring = params.spring()
+    true_energy = []
+    for k in range(len(states) - 1):
+        q, dq = qs[k + 1], qvels[k]
+        dyn = model.dynamics(q, dq)
+        true_energy.append(dyn.kinetic_energy + lam[k] * spring.potential(se3.inv(BIG_STEP) @ dyn.base_T_probe))
+    assert max(true_energy) <= params.max_energy_j * 1.05
     position_error, angle_error = se3.distance(BIG_STEP, states[-1].base_T_probe)
     assert position_error < 2e-3 and angle_error < np.radians(1.0)  # it still gets there, slowly
     assert np.all(series(states, "tank_energy_j") >= 0.0)
@@ -109,13 +119,13 @@ def test_energy_stays_below_emax_through_a_large_step(model):
 
 def test_power_stays_below_pmax_when_the_limit_acts(model):
     params = SaipParams(energy_limit=False, max_power_w=0.2)
-    states, _, _ = simulate(model, params, lambda t: BIG_STEP, 3.0)
+    states, _, _, _ = simulate(model, params, lambda t: BIG_STEP, 3.0)
     beta = series(states, "damping_scale")
     power = series(states, "motion_power_w")
     active = beta > 1.0
     assert active.sum() > 20
     assert power[active].max() <= params.max_power_w * (1 + 1e-9)
-    unlimited, _, _ = simulate(model, replace(params, power_limit=False), lambda t: BIG_STEP, 0.5)
+    unlimited, _, _, _ = simulate(model, replace(params, power_limit=False), lambda t: BIG_STEP, 0.5)
     assert series(unlimited, "motion_power_w").max() > 10 * params.max_power_w
 
 
@@ -132,14 +142,30 @@ def test_tanks_never_go_negative_and_never_give_more_than_they_held(model):
         k = int(t / 1.0)
         return HOME_POSE @ se3.make(se3.rotation_about([0, 0, 1], 0.3 * (-1) ** k), [0.05 * (-1) ** k, 0, 0])
 
-    states, _, controller = simulate(model, params, desired, 6.0, disturbance)
+    states, _, controller, _ = simulate(model, params, desired, 6.0, disturbance)
     tanks = series(states, "tank_energy_j")
     assert tanks.min() >= 0.0
     assert tanks.min() < params.tank_threshold_j  # some tank was drained to its threshold
     held = params.tank_initial_energy_j + controller.energy_received
     assert np.all(controller.energy_delivered <= held + 1e-12)
-    # a nearly empty tank still passes a small torque (eq. 13): the arm keeps moving toward the target
-    assert np.abs(series(states, "torque_nm") - 0).max() > 0
+
+
+def test_a_nearly_empty_tank_scales_its_torque_by_h_over_epsilon(model):
+    """Eq. 13: below epsilon the transmission passes tau_c H / epsilon, a small but non-zero action."""
+    params = SaipParams()
+    eps = params.tank_threshold_j
+    target = HOME_POSE @ se3.make(None, [0.002, -0.001, 0.001])
+    q1 = HOME_Q + 1e-4 * np.arange(1, 8)   # a small motion in the first period: a velocity to damp
+    plain, tanked = SaipController(model, replace(params, tanks=False)), SaipController(model, params)
+    levels = np.array([0.5, 0.25, 0.1, 2.0, 1.0, 0.75, 1.5]) * eps
+    for c in (plain, tanked):
+        c.reset(HOME_Q)
+    tanked.tank_energy[:] = levels
+    gravity = model.dynamics(q1, np.zeros(7)).gravity
+    tau_c = plain.step(q1, target) - gravity
+    tau_o = tanked.step(q1, target) - gravity
+    assert np.all(np.abs(tau_c) > 1e-3)
+    assert np.allclose(tau_o, tau_c * np.minimum(levels / eps, 1.0), rtol=1e-9, atol=1e-12)
 
 
 def test_slow_line_is_tracked_within_1_mm_and_half_a_degree(model):
@@ -150,7 +176,7 @@ def test_slow_line_is_tracked_within_1_mm_and_half_a_degree(model):
         T[:3, 3] += velocity * t
         return T
 
-    states, _, _ = simulate(model, SaipParams(), desired, 4.0)
+    states, _, _, _ = simulate(model, SaipParams(), desired, 4.0)
     for s in states:
         position_error, angle_error = se3.distance(desired(s.time_s), s.base_T_probe)
         assert position_error <= 1e-3 and angle_error <= np.radians(0.5)
@@ -162,7 +188,7 @@ def test_joint_limits_are_respected(model):
     q0[6] = np.radians(-150)
     # 40 deg further about the probe axis needs A7 at -190 deg, beyond its -175 deg limit
     target = model.base_T_probe(q0) @ se3.make(se3.rotation_about([0, 0, 1], np.radians(-40)))
-    states, qs, _ = simulate(model, params, lambda t: target, 3.0, q0=q0)
+    states, qs, _, _ = simulate(model, params, lambda t: target, 3.0, q0=q0)
     assert np.all(qs >= model.q_min) and np.all(qs <= model.q_max)
     tau = series(states, "torque_nm")
     assert np.all(np.abs(tau) <= model.tau_max + 1e-12)
@@ -171,7 +197,7 @@ def test_joint_limits_are_respected(model):
 
 def test_stable_at_5_ms_control_and_1_ms_physics(model):
     rng = np.random.default_rng(3)
-    states, _, _ = simulate(model, SaipParams(), lambda t: HOME_POSE, 3.0, qvel0=rng.normal(scale=0.05, size=7))
+    states, _, _, _ = simulate(model, SaipParams(), lambda t: HOME_POSE, 3.0, qvel0=rng.normal(scale=0.05, size=7))
     energy = series(states, "total_energy_j")
     assert energy[-1] < 1e-4 and energy[-1] < 1e-2 * energy[:20].max()
     assert np.abs(series(states, "velocity")[-20:]).max() < 1e-3
