@@ -231,6 +231,6 @@ def _coverage_or_reason(volume: Volume, scan_path: Path, tissue: TissueModel | N
         from pipeline.params import build
         try:
             tissue = load_tissue_model(build(RunConfig, config, f"{scan.path} @config"))
-        except ValueError as exc:
+        except (ValueError, OSError) as exc:
             return {"coverage_unavailable": f"the tissue model of the scan's @config cannot be built: {exc}"}
     return tissue_coverage(volume, tissue, truth)
