@@ -78,7 +78,7 @@ class Observability:
         return {"status": "constrained" if self.constrained else "under-constrained", "reason": self.reason,
                 "n_points": self.n_points, "min_points": self.min_points,
                 "eigenvalues": self.eigenvalues.tolist(), "min_eigenvalue": self.min_eigenvalue,
-                "condition_number": self.condition_number, "length_scale_mm": 1e3 * self.length_m,
+                "condition_number": self.condition_number if np.isfinite(self.condition_number) else None, "length_scale_mm": 1e3 * self.length_m,
                 "centre_mm": (1e3 * self.centre_m).tolist(), "free_directions": [d.to_dict() for d in self.free]}
 
 

@@ -181,7 +181,7 @@ def write_markdown(path: Path, evaluation: dict, figures: dict[str, Path], input
               *([f"- correction of the assumed pose: {e['correction']['translation_mm']:.2f} mm, "
                  f"{e['correction']['rotation_deg']:.2f} deg"] if e["correction"] else []),
               f"- Hessian eigenvalues (normalised): {', '.join(f'{v:.2e}' for v in obs['eigenvalues'])}; "
-              f"condition number {obs['condition_number']:.3g}", ""]
+              f"condition number {'infinite' if obs['condition_number'] is None else format(obs['condition_number'], '.3g')}", ""]
     if "mri_T_volume" in e:
         lines += ["## Ultrasound volume in MRI coordinates: mri_T_volume (volume frame -> MRI, metres)", "",
                   _matrix_md(e["mri_T_volume"]), ""]

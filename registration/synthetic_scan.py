@@ -88,9 +88,9 @@ def _first_hit(scene: o3d.t.geometry.RaycastingScene, origins: np.ndarray, direc
 
 
 def raster_poses(vertices: np.ndarray, faces: np.ndarray, params: SyntheticScanParams,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """True probe poses ``phantom_T_probe`` (N, 4, 4) of a raster pressed into the mesh, and the
-    centre-line indentation of each (N,) m. The raster covers ``params.coverage`` of the mesh's x-y
+                 rng: np.random.Generator) -> np.ndarray:
+    """True probe poses ``phantom_T_probe`` (N, 4, 4) of a raster pressed into the mesh by a centre-line
+    indentation drawn from ``params.indentation_m`` per frame. The raster covers ``params.coverage`` of the mesh's x-y
     footprint (the lower breast, seen from below): passes along y, spaced along x.
 
     Rays travel +z (up, into the hanging tissue) from below; the probe's z is the inward surface normal,
@@ -101,7 +101,7 @@ def raster_poses(vertices: np.ndarray, faces: np.ndarray, params: SyntheticScanP
     centre, half = (lo + hi) / 2, params.coverage * (hi - lo) / 2
     xs = np.arange(centre[0] - half[0], centre[0] + half[0] + 1e-9, params.line_spacing_m)
     ys = np.arange(centre[1] - half[1], centre[1] + half[1] + 1e-9, params.frame_spacing_m)
-    poses, depths = [], []
+    poses = []
     for i, x in enumerate(xs):
         line_y = ys if i % 2 == 0 else ys[::-1]            # boustrophedon
         travel = np.array([0.0, 1.0 if i % 2 == 0 else -1.0, 0.0])
@@ -115,10 +115,9 @@ def raster_poses(vertices: np.ndarray, faces: np.ndarray, params: SyntheticScanP
             xa /= np.linalg.norm(xa)
             d = rng.uniform(*params.indentation_m)
             poses.append(se3.make(np.column_stack([xa, np.cross(z, xa), z]), o + ti * np.array([0, 0, 1.0]) + d * z))
-            depths.append(d)
     if not poses:
         raise ValueError("the synthetic raster misses the mesh; increase coverage")
-    return np.array(poses), np.array(depths)
+    return np.array(poses)
 
 
 def line_indentation(vertices: np.ndarray, faces: np.ndarray, phantom_T_probe: np.ndarray,
@@ -155,7 +154,7 @@ def synthetic_scan(vertices: np.ndarray, faces: np.ndarray, assumed_base_T_phant
     """
     if indentation not in ("line", "frame", "none"):
         raise ValueError(f"indentation must be 'line', 'frame' or 'none', got {indentation!r}")
-    phantom_T_probe, _ = raster_poses(vertices, faces, params, rng)
+    phantom_T_probe = raster_poses(vertices, faces, params, rng)
     depth = line_indentation(vertices, faces, phantom_T_probe, probe.line_x_m())
     coupled = depth > 0.0
     confidence = confidence_from_coupling(coupled, probe)
