@@ -79,9 +79,8 @@ class Scene:
                 if body.name.startswith(("link_", "flange", "probe")):
                     body.gravcomp = 1.0
         self._add_environment(spec)
-        self._has_tissue = tissue_vertices_m is not None
         tissue = spec.worldbody.add_body(name="tissue", mocap=True)
-        if self._has_tissue:
+        if tissue_vertices_m is not None:
             spec.add_mesh(name="tissue_surface", uservert=np.asarray(tissue_vertices_m, float).ravel(),
                           userface=np.asarray(tissue_faces, np.int32).ravel(),
                           inertia=mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL)

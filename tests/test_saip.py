@@ -203,6 +203,24 @@ def test_stable_at_5_ms_control_and_1_ms_physics(model):
     assert np.abs(series(states, "velocity")[-20:]).max() < 1e-3
 
 
+def test_gravity_compensated_by_the_robot_or_by_the_controller(model):
+    """On a KUKA in FRI torque mode the robot compensates gravity; in simulation the controller can."""
+
+    def hold_error(robot_does_it, controller_does_it):
+        scene = Scene(SceneParams(), robot_gravity_compensation=robot_does_it)
+        robot = MujocoRobot(scene, 0.005)
+        controller = SaipController(model, SaipParams(compensate_gravity=controller_does_it))
+        controller.reset(robot.read().q)
+        for _ in range(200):
+            m = robot.read()
+            robot.command(controller.step(m.q, HOME_POSE, m.time_s))
+        return se3.distance(HOME_POSE, scene.base_T_probe())[0]
+
+    assert hold_error(robot_does_it=False, controller_does_it=True) < 1e-4
+    assert hold_error(robot_does_it=True, controller_does_it=False) < 1e-4
+    assert hold_error(robot_does_it=False, controller_does_it=False) > 5e-3  # sags against the spring
+
+
 def test_period_must_be_a_multiple_of_the_physics_step():
     with pytest.raises(PeriodError, match="whole multiple"):
         MujocoRobot(Scene(SceneParams()), 0.0025)
