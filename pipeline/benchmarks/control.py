@@ -11,8 +11,9 @@ per millimetre of motion (tangent planes between queries).
 The obvious alternative is the same loop with the nearest surface points queried from the mesh (open3d,
 Embree) at every physics step (``requery_distance_m = 0``). It is timed on the first 4 s (``quick``: 1 s);
 ``max_force_difference_n`` is the largest difference of the contact force between the two over that span.
-``realtime_factor`` is simulated over wall-clock time (the headline); ``realtime_factor_cpu`` uses the
-process's CPU time, which depends less on other load on a shared machine.
+``realtime_factor`` is simulated over wall-clock time, the median of the runs (the headline);
+``best_realtime_factor`` the fastest run; ``realtime_factor_cpu`` uses the process's CPU time, which
+depends less on other load on a shared machine.
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ def run(repeat: int | None = None, quick: bool = False) -> dict:
         "realtime_factor": seconds / wall,
         "baseline_realtime_factor": baseline_seconds / base_wall,
         "speedup": (seconds / wall) / (baseline_seconds / base_wall),
+        "best_realtime_factor": seconds / min(walls),
         "realtime_factor_cpu": seconds / cpu,
         "baseline_realtime_factor_cpu": baseline_seconds / base_cpu,
         "simulated_s": seconds,
