@@ -134,7 +134,11 @@ def compute(out_dir: str | Path, stages: tuple[str, ...] = STAGES, config: RunCo
     runners = stage_runners()
     results = {}
     for stage in STAGES[:last + 1]:
-        runners[stage](config, out_dir)
+        try:
+            runners[stage](config, out_dir)
+        except Exception as exc:
+            raise RuntimeError(f"golden: the {stage} stage failed on {GOLDEN_CONFIG.name}: "
+                               f"{type(exc).__name__}: {exc}") from exc
         if stage in stages:
             figures = summary.stage_figures(out_dir, stage)
             if figures is None or "error" in figures:

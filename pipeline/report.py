@@ -170,21 +170,21 @@ def _plan_section(out_dir: Path, f: dict | None, figures_dir: Path) -> list[str]
 def _plan_figure(plan, path: Path) -> Path:
     """Waypoints over the surface seen along the rays, coloured by tilt; tilt and height along the path."""
     f = summary.plan_figures(plan)
-    ray = np.asarray(plan.path_params.get("ray_direction", (0.0, 0.0, 1.0)), float)
-    ray /= np.linalg.norm(ray)
-    tilt = np.rad2deg(np.arccos(np.clip(plan.phantom_T_probe[:, :3, 2] @ ray, -1, 1)))
-    p = 1e3 * plan.phantom_T_probe[:, :3, 3]
+    tilt_rad, height_m = summary.plan_tilt_height(plan)
+    tilt = np.rad2deg(tilt_rad)
+    plane = _plane_across(np.asarray(plan.path_params.get("ray_direction", (0.0, 0.0, 1.0)), float))
+    p = 1e3 * plan.phantom_T_probe[:, :3, 3] @ plane.T
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4.2))
-    v = 1e3 * plan.surface_vertices_m
+    v = 1e3 * plan.surface_vertices_m @ plane.T
     ax0.scatter(v[:, 0], v[:, 1], s=0.2, c="0.85")
     for k in np.unique(plan.segment):
         ax0.plot(p[plan.segment == k, 0], p[plan.segment == k, 1], c="0.4", lw=0.8)
     sc = ax0.scatter(p[:, 0], p[:, 1], c=tilt, s=10, cmap="viridis")
     fig.colorbar(sc, ax=ax0, label="tilt (deg)")
-    ax0.set(aspect="equal", xlabel="phantom x (mm)", ylabel="phantom y (mm)",
+    ax0.set(aspect="equal", xlabel="u (mm, phantom x for rays along z)", ylabel="v (mm, phantom y)",
             title=f"{f['waypoints']} waypoints, {f['passes']} pass(es)")
     s = 1e3 * plan.s
-    ax1.plot(s, 1e3 * plan.phantom_T_probe[:, :3, 3] @ ray, c="tab:blue")
+    ax1.plot(s, 1e3 * height_m, c="tab:blue")
     ax1.set(xlabel="arc length s (mm)", ylabel="height along the rays (mm)", title="along the path")
     twin = ax1.twinx()
     twin.plot(s, tilt, c="tab:orange")
@@ -193,6 +193,15 @@ def _plan_figure(plan, path: Path) -> Path:
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
+
+
+def _plane_across(ray: np.ndarray) -> np.ndarray:
+    """Two orthonormal rows (u, v) across the ray direction: phantom x and y for a ray along +z. (2, 3)."""
+    ray = ray / np.linalg.norm(ray)
+    seed = np.eye(3)[0] if abs(ray[0]) < 0.9 else np.eye(3)[1]
+    u = seed - (seed @ ray) * ray
+    u /= np.linalg.norm(u)
+    return np.stack([u, np.cross(ray, u)])
 
 
 def _scan_section(out_dir: Path, f: dict | None, figures_dir: Path) -> list[str]:

@@ -33,17 +33,19 @@ NOT_BREAST = tuple(LABEL[name] for name in ("air", "gel", "muscle", "bone"))
 _TISSUE_SLAB_VOXELS = 2_000_000   # coverage: tissue voxels mapped into the volume per batch
 
 
-def plan_figures(plan: Plan) -> dict:
-    """Waypoints, passes, path length, tilt and height ranges of a plan.
-
-    Tilt is the angle between the probe axis (z, into tissue) and the planning ray direction; height
-    is the waypoint position along the ray direction; both in the phantom frame.
-    """
+def plan_tilt_height(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+    """Per waypoint: tilt (rad), the angle between the probe axis (z, into tissue) and the planning ray
+    direction, and height (m), the position along the ray direction; both in the phantom frame. (N,) each."""
     ray = np.asarray(plan.path_params.get("ray_direction", (0.0, 0.0, 1.0)), float)
     ray = ray / np.linalg.norm(ray)
-    z_axes = plan.phantom_T_probe[:, :3, 2]
-    tilt = np.arccos(np.clip(z_axes @ ray, -1.0, 1.0))
-    height = plan.phantom_T_probe[:, :3, 3] @ ray
+    tilt = np.arccos(np.clip(plan.phantom_T_probe[:, :3, 2] @ ray, -1.0, 1.0))
+    return tilt, plan.phantom_T_probe[:, :3, 3] @ ray
+
+
+def plan_figures(plan: Plan) -> dict:
+    """Waypoints, passes, path length (arc length s, and the chords within passes), tilt and height
+    ranges (:func:`plan_tilt_height`) of a plan."""
+    tilt, height = plan_tilt_height(plan)
     positions = plan.base_T_probe[:, :3, 3]
     same_pass = np.diff(plan.segment) == 0
     chord = np.linalg.norm(np.diff(positions, axis=0), axis=1)
