@@ -15,10 +15,10 @@ mode "B", sink mode "all"):
    i.e. the solution of the graph-Laplacian Dirichlet problem ``L_uu x = -L_us 1``.
 
 The Dirichlet problem is symmetric positive definite with conductances spanning five decades, so it
-is solved with conjugate gradients preconditioned by a multigrid V-cycle built for its shape: zebra
-Gauss-Seidel on whole columns (each column is a tridiagonal solve, exact along the beam, where the
-coupling is strongest), coarsened by merging neighbouring columns pairwise (the Galerkin operator of a
-graph Laplacian under aggregation is again an 8-connected graph Laplacian) down to one column, whose
+is solved with conjugate gradients preconditioned by a multigrid V-cycle built for its shape: damped
+Jacobi on whole columns (each column is a tridiagonal solve, exact along the beam, where the coupling
+is strongest), coarsened by merging neighbouring columns pairwise (the Galerkin operator of a graph
+Laplacian under aggregation is again an 8-connected graph Laplacian) down to one column, whose
 tridiagonal solve is exact. The grid layout and buffers are built once per image shape; a
 :class:`ConfidenceMapper` also keeps its last solution, so a stream of similar frames starts each solve
 from the previous map.
@@ -35,6 +35,7 @@ EPS = float(np.finfo(np.float64).eps)  # the reference's guard in its min-max no
 CONDUCTANCE_FLOOR = 1e-5  # added to every edge conductance by the reference (its "10e-6")
 N_FIELDS = 7  # per level: n, e, d, a (edge conductances), diag, inv_pivot, multiplier
 N_VECTORS = 4  # per level: right-hand side, solution, residual scratch, sweep scratch
+SMOOTHING_DAMPING = 0.8  # line-Jacobi damping; < 1 keeps the V-cycle positive definite
 _NJIT = dict(cache=True, nogil=True, boundscheck=False)
 
 
@@ -79,8 +80,8 @@ class ConfidenceMapper:
     def __init__(self, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05,
                  tol: float = 2e-6, max_iterations: int = 500):
         for name, value in (("alpha", alpha), ("beta", beta), ("gamma", gamma), ("tol", tol)):
-            if not np.isfinite(value) or value < 0:
-                raise ConfidenceInputError(f"{name} = {value} must be a finite number >= 0")
+            if not np.isfinite(value) or value < 0 or (name == "tol" and value == 0):
+                raise ConfidenceInputError(f"{name} = {value} must be a finite number >= 0 (tol > 0)")
         self.alpha, self.beta, self.gamma = float(alpha), float(beta), float(gamma)
         self.tol = float(tol)
         self.max_iterations = int(max_iterations)
@@ -326,11 +327,11 @@ def _matvec(fields, offsets, widths, height, lv, x, y):
 
 
 @numba.njit(**_NJIT)
-def _sweep(fields, offsets, widths, height, lv, b, x, t, first):
-    """Exact solves of the columns first, first+2, ... of level lv given the other columns (zebra GS).
+def _smooth(fields, offsets, widths, height, lv, b, x, t, from_zero, omega):
+    """One damped line-Jacobi sweep on level lv: x += omega (M^-1 (b - (A - M) x) - x).
 
-    The tridiagonal solves run for every column at once (contiguous, so they vectorise) and only the
-    columns of this colour are kept: their right-hand sides depend only on the other colour.
+    M holds the columns' tridiagonal blocks (exact along the beam); every column is solved at once, so
+    the loops over columns are contiguous and vectorise. ``from_zero``: x is 0 (no coupling to add).
     """
     n = _level(fields[0], offsets, widths, height, lv)
     e = _level(fields[1], offsets, widths, height, lv)
@@ -340,24 +341,29 @@ def _sweep(fields, offsets, widths, height, lv, b, x, t, first):
     mul = _level(fields[6], offsets, widths, height, lv)
     wp = widths[lv] + 2
     for r in range(1, height - 1):  # forward elimination (mul is 0 on row 1, t is 0 on row 0)
-        for c in range(1, wp - 1):
-            t[r, c] = (b[r, c] + e[r, c] * x[r, c - 1] + e[r, c + 1] * x[r, c + 1]
-                       + d[r, c] * x[r - 1, c - 1] + d[r + 1, c + 1] * x[r + 1, c + 1]
-                       + a[r, c] * x[r + 1, c - 1] + a[r - 1, c + 1] * x[r - 1, c + 1]
-                       + mul[r, c] * t[r - 1, c])
+        if from_zero:
+            for c in range(1, wp - 1):
+                t[r, c] = b[r, c] + mul[r, c] * t[r - 1, c]
+        else:
+            for c in range(1, wp - 1):
+                t[r, c] = (b[r, c] + e[r, c] * x[r, c - 1] + e[r, c + 1] * x[r, c + 1]
+                           + d[r, c] * x[r - 1, c - 1] + d[r + 1, c + 1] * x[r + 1, c + 1]
+                           + a[r, c] * x[r + 1, c - 1] + a[r - 1, c + 1] * x[r - 1, c + 1]
+                           + mul[r, c] * t[r - 1, c])
     for c in range(1, wp - 1):
         t[height - 2, c] *= inv[height - 2, c]
     for r in range(height - 3, 0, -1):  # back substitution, in place
         for c in range(1, wp - 1):
             t[r, c] = (t[r, c] + n[r + 1, c] * t[r + 1, c]) * inv[r, c]
     for r in range(1, height - 1):
-        for c in range(first, wp - 1, 2):
-            x[r, c] = t[r, c]
+        for c in range(1, wp - 1):
+            x[r, c] += omega * (t[r, c] - x[r, c])
 
 
 @numba.njit(**_NJIT)
 def _vcycle(fields, vectors, offsets, widths, height, r0, z0):
-    """z0 = B r0 with B one symmetric V-cycle (zebra column GS, pairwise column aggregation)."""
+    """z0 = B r0, B one symmetric V-cycle: damped line Jacobi before and after the coarse correction,
+    pairwise column aggregation, an exact column solve on the one-column level."""
     nlev = len(widths)
     b = _level(vectors[0], offsets, widths, height, 0)
     b[:] = r0
@@ -367,8 +373,7 @@ def _vcycle(fields, vectors, offsets, widths, height, r0, z0):
         res = _level(vectors[2], offsets, widths, height, lv)
         t = _level(vectors[3], offsets, widths, height, lv)
         x[:] = 0.0
-        _sweep(fields, offsets, widths, height, lv, b, x, t, 1)
-        _sweep(fields, offsets, widths, height, lv, b, x, t, 2)
+        _smooth(fields, offsets, widths, height, lv, b, x, t, True, SMOOTHING_DAMPING)
         _matvec(fields, offsets, widths, height, lv, x, res)
         bc = _level(vectors[0], offsets, widths, height, lv + 1)
         for r in range(1, height - 1):
@@ -378,8 +383,8 @@ def _vcycle(fields, vectors, offsets, widths, height, r0, z0):
     last = nlev - 1
     x = _level(vectors[1], offsets, widths, height, last)
     x[:] = 0.0
-    _sweep(fields, offsets, widths, height, last, _level(vectors[0], offsets, widths, height, last), x,
-           _level(vectors[3], offsets, widths, height, last), 1)
+    _smooth(fields, offsets, widths, height, last, _level(vectors[0], offsets, widths, height, last), x,
+            _level(vectors[3], offsets, widths, height, last), True, 1.0)
     for lv in range(nlev - 2, -1, -1):
         b = _level(vectors[0], offsets, widths, height, lv)
         x = _level(vectors[1], offsets, widths, height, lv)
@@ -388,8 +393,7 @@ def _vcycle(fields, vectors, offsets, widths, height, r0, z0):
         for r in range(1, height - 1):
             for c in range(1, widths[lv] + 1):
                 x[r, c] += xc[r, (c + 1) // 2]
-        _sweep(fields, offsets, widths, height, lv, b, x, t, 2)
-        _sweep(fields, offsets, widths, height, lv, b, x, t, 1)
+        _smooth(fields, offsets, widths, height, lv, b, x, t, False, SMOOTHING_DAMPING)
     z0[:] = _level(vectors[1], offsets, widths, height, 0)
 
 
