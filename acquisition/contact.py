@@ -36,6 +36,10 @@ from acquisition.probe import ProbeParams
 from pipeline.params import param
 
 
+class ContactMeshError(ValueError):
+    """The tissue surface cannot be used for contact (wrong shape or inward-facing triangles)."""
+
+
 @dataclass(frozen=True)
 class ContactParams:
     """Tissue elasticity and contact model. Defaults: a PVC-plastisol phantom / soft breast tissue."""
@@ -189,8 +193,14 @@ class TissueContact:
         faces = np.asarray(faces)
         if vertices_m.ndim != 2 or vertices_m.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3 \
                 or len(faces) == 0:
-            raise ValueError(f"tissue surface must be vertices (V, 3) and triangles (F, 3), got "
+            raise ContactMeshError(f"tissue surface must be vertices (V, 3) and triangles (F, 3), got "
                              f"{vertices_m.shape} and {faces.shape}")
+        v = vertices_m.astype(float)[faces]
+        signed_volume = np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0
+        if signed_volume <= 0.0:
+            raise ContactMeshError(f"tissue surface encloses a signed volume of {signed_volume:.3g} m^3: its "
+                                   f"triangles face inwards (or it is open); reverse the vertex order of every "
+                                   f"face so the normals point out of the tissue")
         self.params = params
         self.probe = probe
         self._scene = o3d.t.geometry.RaycastingScene()

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from acquisition.contact import (ContactParams, TissueContact, flange_wrench, flat_punch_force,
-                                 scanline_indentation)
+from acquisition.contact import (ContactMeshError, ContactParams, TissueContact, flange_wrench,
+                                 flat_punch_force, scanline_indentation)
 from acquisition.fri import MujocoRobot
 from acquisition.probe import ProbeParams
 from acquisition.robot_model import HOME_Q, RobotModel
@@ -41,6 +41,14 @@ def test_uniform_indentation_gives_the_flat_punch_force():
         assert np.allclose(scanline_indentation(state), depth, atol=1e-9)
         assert scanline_indentation(state).shape == (PROBE.columns,)
     assert contact.evaluate(probe_at(-0.001)).normal_force_n == 0.0
+
+
+def test_inward_facing_surface_is_refused():
+    box = slab()
+    with pytest.raises(ContactMeshError, match="inwards"):
+        TissueContact(box.vertices, box.faces[:, ::-1])
+    with pytest.raises(ContactMeshError, match="triangles"):
+        TissueContact(box.vertices, np.zeros((0, 3), int))
 
 
 def test_tilted_probe_penetrates_as_the_plane_says_and_torques_towards_flat():
