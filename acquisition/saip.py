@@ -195,6 +195,9 @@ class SaipController:
         p = self.params
         dt = p.control_period_s
         q = np.asarray(q, float)
+        if not (np.isfinite(q).all() and np.isfinite(base_T_desired).all()):
+            raise ValueError("SaipController.step: the measured q or the desired pose contains NaN or inf; "
+                             "check the measurement and the reference trajectory")
         dq_step = q - self._q_prev
         dq = dq_step / dt
         # Tank bookkeeping for the torque held during the last period.

@@ -221,6 +221,19 @@ def test_gravity_compensated_by_the_robot_or_by_the_controller(model):
     assert hold_error(robot_does_it=False, controller_does_it=False) > 5e-3  # sags against the spring
 
 
+def test_bad_inputs_are_refused(model):
+    controller = SaipController(model)
+    with pytest.raises(RuntimeError, match="reset"):
+        controller.step(HOME_Q, HOME_POSE)
+    controller.reset(HOME_Q)
+    bad = HOME_POSE.copy()
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        controller.step(HOME_Q, bad)
+    with pytest.raises(ValueError, match="A2"):
+        controller.reset(np.where(np.arange(7) == 1, 2.5, HOME_Q))
+
+
 def test_period_must_be_a_multiple_of_the_physics_step():
     with pytest.raises(PeriodError, match="whole multiple"):
         MujocoRobot(Scene(SceneParams()), 0.0025)
