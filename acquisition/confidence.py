@@ -36,7 +36,7 @@ CONDUCTANCE_FLOOR = 1e-5  # added to every edge conductance by the reference (it
 N_FIELDS = 7  # per level: n, e, d, a (edge conductances), diag, inv_pivot, multiplier
 N_VECTORS = 4  # per level: right-hand side, solution, residual scratch, sweep scratch
 SMOOTHING_DAMPING = 0.8  # line-Jacobi damping; < 1 keeps the V-cycle positive definite
-_NJIT = dict(cache=True, nogil=True, boundscheck=False)
+_NJIT = dict(cache=True, nogil=True, boundscheck=False, fastmath=True)
 
 
 class ConfidenceInputError(InputError):
@@ -350,13 +350,13 @@ def _smooth(fields, offsets, widths, height, lv, b, x, t, from_zero, omega):
                            + d[r, c] * x[r - 1, c - 1] + d[r + 1, c + 1] * x[r + 1, c + 1]
                            + a[r, c] * x[r + 1, c - 1] + a[r - 1, c + 1] * x[r - 1, c + 1]
                            + mul[r, c] * t[r - 1, c])
+    last = height - 2
     for c in range(1, wp - 1):
-        t[height - 2, c] *= inv[height - 2, c]
-    for r in range(height - 3, 0, -1):  # back substitution, in place
+        t[last, c] *= inv[last, c]
+        x[last, c] += omega * (t[last, c] - x[last, c])
+    for r in range(height - 3, 0, -1):  # back substitution in place, then the damped update
         for c in range(1, wp - 1):
             t[r, c] = (t[r, c] + n[r + 1, c] * t[r + 1, c]) * inv[r, c]
-    for r in range(1, height - 1):
-        for c in range(1, wp - 1):
             x[r, c] += omega * (t[r, c] - x[r, c])
 
 
