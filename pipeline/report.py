@@ -106,13 +106,16 @@ def _run_config(out_dir: Path) -> tuple[dict | None, str]:
 
 
 def _manifests(out_dir: Path) -> list[dict]:
+    """The runner's stage manifests, in pipeline order (unknown stages last)."""
     found = []
-    for path in sorted((out_dir / MANIFEST_DIR).glob("*.json")):
+    for path in (out_dir / MANIFEST_DIR).glob("*.json"):
         try:
             found.append(json.loads(path.read_text()))
         except json.JSONDecodeError:
             continue
-    return found
+    order = [*summary.STAGE_FILES, "report"]
+    return sorted(found, key=lambda m: (order.index(m["stage"]) if m.get("stage") in order else len(order),
+                                        str(m.get("stage"))))
 
 
 def _what_ran(out_dir: Path, config_doc: dict | None, config_source: str) -> list[str]:

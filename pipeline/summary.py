@@ -121,14 +121,23 @@ def breast_mask(tissue: TissueModel) -> np.ndarray:
 
 def tissue_coverage(volume: Volume, tissue: TissueModel, base_T_phantom: np.ndarray) -> dict:
     """Fraction of the breast tissue voxels (at the true pose ``base_T_phantom``) inside the volume's hit
-    mask, and inside hit-or-filled voxels; tissue voxel centres go to the nearest volume voxel.
+    mask, and inside hit-or-filled voxels; tissue voxel centres go to the nearest volume voxel. Only the
+    tissue voxels in the volume's bounding box (seen in the phantom frame) are mapped.
 
     Returns ``{"tissue_voxels", "tissue_volume_m3", "coverage", "coverage_with_filled"}``.
     """
     base_T_phantom = se3.check_rigid(base_T_phantom, "true base_T_phantom")
-    tissue_kji = np.argwhere(breast_mask(tissue))
+    breast = breast_mask(tissue)
+    n = int(breast.sum())
     volume_T_phantom = se3.inv(volume.base_T_volume) @ base_T_phantom
     shape_xyz = np.array(volume.data.shape[::-1])
+    # The volume's box (half a voxel beyond the outer centres) in tissue voxel indices, one voxel of margin.
+    corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+    box_m = (corners * shape_xyz - 0.5) * volume.spacing_m
+    box_ijk = tissue.voxel_coordinates(se3.apply(se3.inv(volume_T_phantom), box_m))
+    lo = np.clip(np.floor(box_ijk.min(axis=0)).astype(int) - 1, 0, tissue.shape_xyz)
+    hi = np.clip(np.ceil(box_ijk.max(axis=0)).astype(int) + 2, 0, tissue.shape_xyz)
+    tissue_kji = np.argwhere(breast[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]]) + lo[::-1]
     known = volume.mask | (volume.filled if volume.filled is not None else False)
     hit = filled_or_hit = 0
     for start in range(0, len(tissue_kji), _TISSUE_SLAB_VOXELS):
@@ -139,7 +148,6 @@ def tissue_coverage(volume: Volume, tissue: TissueModel, base_T_phantom: np.ndar
         i, j, k = ijk[inside].T
         hit += int(volume.mask[k, j, i].sum())
         filled_or_hit += int(known[k, j, i].sum())
-    n = len(tissue_kji)
     return {"tissue_voxels": n, "tissue_volume_m3": float(n * np.prod(tissue.spacing_m)),
             "coverage": hit / n if n else 0.0, "coverage_with_filled": filled_or_hit / n if n else 0.0}
 

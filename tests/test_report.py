@@ -156,9 +156,12 @@ def test_config_snapshot_and_seed(run_dir):
 
 def test_manifests_listed(run_dir):
     (run_dir / ".rbus").mkdir()
-    (run_dir / ".rbus" / "plan.json").write_text(json.dumps({"stage": "plan", "seconds": 1.25,
-                                                             "outputs": {"plan.h5": "abc"}}))
-    assert "| plan | 1.2 | `plan.h5` |" in write_report(run_dir).read_text()
+    for stage, seconds, output in (("register", 2.0, "registration.json"), ("plan", 1.25, "plan.h5"),
+                                   ("scan", 30.0, "scan.h5")):
+        (run_dir / ".rbus" / f"{stage}.json").write_text(json.dumps({"stage": stage, "seconds": seconds,
+                                                                     "outputs": {output: "abc"}}))
+    text = write_report(run_dir).read_text()
+    assert "| plan | 1.2 | `plan.h5` |\n| scan | 30.0 | `scan.h5` |\n| register | 2.0 | `registration.json` |" in text
 
 
 def test_absent_stages_say_not_run(tmp_path):
@@ -203,6 +206,13 @@ def test_tissue_coverage_known_case():
     assert out["coverage_with_filled"] == pytest.approx(1.0, abs=0.01)  # every voxel hit or filled
     # At a pose 5 cm away the block is outside the volume.
     assert tissue_coverage(volume, tissue, se3.make(translation=[0.05, 0, 0]) @ base_T_phantom)["coverage"] == 0.0
+    # A volume (every voxel hit) whose box ends at phantom x = -0.15 mm holds the block's half x < 0 only:
+    # the tissue outside its box counts as uncovered.
+    half = np.ones((40, 40, 40), bool)
+    base_T_half = base_T_phantom @ se3.make(translation=[-0.0199, -0.01, -0.02])
+    box = Volume(data=half.astype(np.float32), weight=half.astype(np.float32), mask=half, spacing_m=np.full(3, vs),
+                 origin_m=base_T_half[:3, 3], direction=base_T_half[:3, :3])
+    assert tissue_coverage(box, tissue, base_T_phantom)["coverage"] == 0.5
 
 
 def test_summary_of_an_empty_folder(tmp_path):
