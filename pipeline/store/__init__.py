@@ -46,13 +46,16 @@ def atomic_h5(path: str | Path, kind: str, version: int) -> Iterator[h5py.File]:
             tmp.unlink()
 
 
-def open_h5(path: str | Path, kind: str, version: int, mode: str = "r") -> h5py.File:
-    """Open an existing file of ``kind`` and check its schema (versions up to ``version`` are read)."""
+def open_h5(path: str | Path, kind: str, version: int, mode: str = "r", swmr: bool = False) -> h5py.File:
+    """Open an existing file of ``kind`` and check its schema (versions up to ``version`` are read).
+
+    ``swmr=True`` reads a file appended in SWMR mode, also one whose writer was killed (its superblock
+    still says "open for write", which a plain open refuses)."""
     path = Path(path)
     if not path.is_file():
         raise StoreError(f"{path} does not exist; run the stage that writes it (rbus {kind}) or pass the right path")
     try:
-        f = h5py.File(path, mode)
+        f = _open_swmr(path) if swmr and mode == "r" else h5py.File(path, mode)
     except OSError as exc:
         raise StoreError(f"{path} is not a readable HDF5 file ({exc}); it may be truncated: "
                          f"rerun the stage that wrote it") from exc
@@ -72,6 +75,14 @@ def open_h5(path: str | Path, kind: str, version: int, mode: str = "r") -> h5py.
         raise StoreError(f"{path} has schema {found}, newer than this rbus reads ({schema_name(kind, version)}); "
                          f"upgrade rbus to read it")
     return f
+
+
+def _open_swmr(path: Path) -> h5py.File:
+    """A SWMR read (files appended by a SWMR writer, finished or killed), else a plain read."""
+    try:
+        return h5py.File(path, "r", libver="latest", swmr=True)
+    except OSError:
+        return h5py.File(path, "r")
 
 
 def dataset(f: h5py.File, name: str, shape_tail: tuple | None = None) -> np.ndarray:

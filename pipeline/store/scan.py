@@ -182,7 +182,7 @@ def read_scan(path: str | Path, require_complete: bool = False, with_ground_trut
     Raises StoreError when a required field is missing, counts disagree, or a pose is not rigid.
     """
     path = Path(path)
-    with store.open_h5(path, KIND, VERSION) as f:
+    with store.open_h5(path, KIND, VERSION, swmr=True) as f:
         complete = bool(f.attrs.get("complete", False))
         if require_complete and not complete:
             raise store.StoreError(f"{path} is an unfinished scan (the writer was interrupted); rerun "

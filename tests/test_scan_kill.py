@@ -1,0 +1,76 @@
+"""A real kill: `rbus scan` in a subprocess is SIGKILLed mid-scan; every frame written so far reads back."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from acquisition.placement import true_base_T_phantom
+from acquisition.tissue_models import load_tissue_model
+from pipeline import se3
+from pipeline.config import load_config
+from pipeline.stages.plan import make_plan
+from pipeline.store.plan import write_plan
+from pipeline.store.scan import read_scan
+
+CONFIG = """
+[plan]
+length_m = 0.06
+centre_m = [0.0, -0.06]
+[scan]
+image_rate_hz = 12.0
+"""
+
+
+def _frames_written(path: Path) -> int:
+    try:
+        with h5py.File(path, "r", libver="latest", swmr=True) as f:
+            return int(f.attrs.get("n_frames", 0))
+    except OSError:   # not created yet, or not yet in SWMR mode
+        return 0
+
+
+def test_sigkill_mid_scan_leaves_every_frame_readable(tmp_path):
+    config_file = tmp_path / "config.toml"
+    config_file.write_text(CONFIG)
+    cfg = load_config(config_file)
+    tissue = load_tissue_model(cfg)
+    truth = true_base_T_phantom(cfg.placement)
+    write_plan(tmp_path / "plan.h5", make_plan(tissue.surface_vertices_m, tissue.surface_faces, cfg.plan, truth,
+                                               true_base_T_phantom=truth))
+    scan_file = tmp_path / "scan.h5"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "scan", "--plan", str(tmp_path / "plan.h5"),
+                             "--out", str(tmp_path), "--config", str(config_file)],
+                            cwd=Path(__file__).resolve().parents[1], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while _frames_written(scan_file) < 8:
+            if proc.poll() is not None:
+                pytest.fail(f"rbus scan ended before the kill: {proc.stderr.read().decode()[-2000:]}")
+            if time.monotonic() > deadline:
+                pytest.fail("rbus scan wrote fewer than 8 frames in 120 s")
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    scan = read_scan(scan_file, with_ground_truth=True)
+    assert not scan.complete
+    assert scan.n_frames >= 8
+    assert np.all(np.diff(scan.frames["time"]) > 0)
+    assert se3.check_rigid(scan.base_T_probe).shape == (scan.n_frames, 4, 4)
+    assert scan.frames["confidence"].shape[0] == scan.images.shape[0] == scan.n_frames
+    assert np.isfinite(scan.frames["c_mean"]).all() and scan.images.max() > 0
+    # an interrupted scan is not "finished": rbus scan may replace it without --force
+    with pytest.raises(ValueError, match="unfinished"):
+        read_scan(scan_file, require_complete=True)
