@@ -2,14 +2,17 @@
 
 A scan line couples when the top of its confidence map is confident (the face is on the skin, not in
 air). Its face point — from the tracked ``base_T_probe`` and the calibration ``probe_T_image`` — lies on
-the *compressed* skin; shifted back along the probe axis by the measured indentation, it lies on the
-rest (undeformed) skin that the MRI saw. Scans that record no indentation give the face points as they
-are, and the result says so.
+the *compressed* skin, ``indentation_m`` below the undeformed skin that the MRI saw. As scan.h5 defines it
+(the contact model's depth of the face point below the undeformed skin), that depth is measured to the
+nearest skin point, i.e. along the skin normal; here the point is first shifted back along the probe
+axis (the skin normal's best guess before registration), and :func:`shift_along_normals` re-shifts it
+along the MRI skin's normal once a registration estimate exists. Scans that record no indentation give
+the face points as they are, and the result says so.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -28,12 +31,14 @@ class ContactError(InputError):
 class ContactPoints:
     """Skin points seen by the probe, in the base frame.
 
-    points_m (N, 3): rest-skin points; probe_axis (N, 3): unit probe z (into tissue) at each point;
+    points_m (N, 3): rest-skin points; face_m (N, 3): the face points they came from (compressed skin);
+    probe_axis (N, 3): unit probe z (into tissue) at each point;
     frame (N,), line (N,): the frame and scan line each came from; indentation_m (N,): the shift applied;
     indentation_source: ``"line"``, ``"frame"`` or ``"none"``; coupled_fraction: coupled lines / all lines.
     """
 
     points_m: np.ndarray
+    face_m: np.ndarray
     probe_axis: np.ndarray
     frame: np.ndarray
     line: np.ndarray
@@ -43,6 +48,17 @@ class ContactPoints:
 
     def __len__(self) -> int:
         return len(self.points_m)
+
+    def subset(self, keep: np.ndarray) -> "ContactPoints":
+        """The contact points selected by the index or mask ``keep``."""
+        return replace(self, points_m=self.points_m[keep], face_m=self.face_m[keep], probe_axis=self.probe_axis[keep],
+                       frame=self.frame[keep], line=self.line[keep], indentation_m=self.indentation_m[keep])
+
+
+def shift_along_normals(contacts: ContactPoints, outward_normals: np.ndarray) -> ContactPoints:
+    """Rest-skin points re-estimated as face point + indentation x outward skin normal (N, 3, base frame),
+    the direction in which scan.h5's indentation is measured."""
+    return replace(contacts, points_m=contacts.face_m + contacts.indentation_m[:, None] * outward_normals)
 
 
 def face_points(probe_T_image: np.ndarray, columns: int) -> np.ndarray:
@@ -113,10 +129,11 @@ def contact_points(scan: Scan, top_depth_m: float = 0.003, threshold: float = 0.
         depth, source = np.zeros_like(depth), "none"
     coupled &= np.isfinite(depth)
     frame, line = np.nonzero(coupled)
-    probe_points = face_points(scan.probe_T_image, columns)[line]
-    probe_points[:, 2] -= depth[frame, line]
     base_T_probe = scan.base_T_probe[frame]
-    points = np.einsum("nij,nj->ni", base_T_probe[:, :3, :3], probe_points) + base_T_probe[:, :3, 3]
-    return ContactPoints(points_m=points, probe_axis=base_T_probe[:, :3, 2], frame=frame, line=line,
+    face = np.einsum("nij,nj->ni", base_T_probe[:, :3, :3], face_points(scan.probe_T_image, columns)[line]) \
+        + base_T_probe[:, :3, 3]
+    axis = base_T_probe[:, :3, 2]
+    return ContactPoints(points_m=face - depth[frame, line][:, None] * axis, face_m=face, probe_axis=axis,
+                         frame=frame, line=line,
                          indentation_m=depth[frame, line], indentation_source=source,
                          coupled_fraction=float(coupled.sum() / max(1, keep.sum() * n)))

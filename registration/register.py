@@ -16,7 +16,7 @@ from pipeline import se3
 from pipeline.params import param
 from pipeline.store.scan import Scan
 from registration import metrics, observability, rigid
-from registration.contact_points import ContactError, ContactPoints, contact_points
+from registration.contact_points import ContactError, ContactPoints, contact_points, shift_along_normals
 from registration.skin_target import SkinTarget
 
 ASSUMED_POSE_ATTR = "assumed_base_T_phantom"  # scan attribute: the assumed (planning) pose, JSON 4x4, metres
@@ -40,6 +40,11 @@ class RegisterParams:
     coupling_threshold: float = param(0.5, lo=0.0, hi=1.0, doc="mean band confidence above which a line is coupled")
     line_stride: int = param(4, lo=1, hi=256, doc="use every n-th scan line")
     correct_indentation: bool = param(True, doc="shift contact points back by the measured indentation")
+    indentation_direction: str = param("normal", choices=("normal", "probe_axis"),
+                                       doc="direction the indentation is measured in: the skin normal (scan.h5's "
+                                           "contact-model depth) or the probe axis (a depth along the beam)")
+    normal_passes: int = param(2, lo=0, hi=10, doc="re-shifts along the MRI skin normal, each refined by the "
+                                                    "last two schedule stages")
     min_points: int = param(50, lo=6, hi=10**7, doc="fewer contact points than this is under-constrained")
     min_eigenvalue: float = param(5e-4, lo=0.0, hi=1.0, doc="normalised Hessian eigenvalue below which a direction is free")
     max_correction_m: float = param(0.1, lo=0.0, hi=10.0,
@@ -89,8 +94,7 @@ def thin(contacts: ContactPoints, voxel_m: float) -> ContactPoints:
     keys = np.floor(contacts.points_m / voxel_m).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
     keep = np.sort(first)
-    return ContactPoints(contacts.points_m[keep], contacts.probe_axis[keep], contacts.frame[keep], contacts.line[keep],
-                         contacts.indentation_m[keep], contacts.indentation_source, contacts.coupled_fraction)
+    return contacts.subset(keep)
 
 
 def register_contacts(contacts: ContactPoints, target: SkinTarget, assumed_mri_T_base: np.ndarray | None,
@@ -106,6 +110,14 @@ def register_contacts(contacts: ContactPoints, target: SkinTarget, assumed_mri_T
     icp = rigid.register_rigid(contacts.points_m, -contacts.probe_axis, target, assumed_mri_T_base, params.start,
                                params.schedule_m, params.kernel, params.kernel_ratio, params.max_iterations,
                                params.min_fitness, seed)
+    if params.indentation_direction == "normal" and contacts.indentation_source != "none":
+        for _ in range(params.normal_passes):
+            _, normals = target.closest(se3.apply(icp.mri_T_base, contacts.face_m))
+            contacts = shift_along_normals(contacts, normals @ icp.mri_T_base[:3, :3])
+            T, last = rigid.refine_point_to_plane(rigid.point_cloud(contacts.points_m), target, icp.mri_T_base,
+                                                  params.schedule_m[-2:], params.kernel, params.kernel_ratio,
+                                                  params.max_iterations)
+            icp = rigid.RigidResult(T, float(last.fitness), float(last.inlier_rmse), params.schedule_m[-1], icp.start)
     _, normals = target.closest(se3.apply(icp.mri_T_base, contacts.points_m))
     obs = observability.analyse(contacts.points_m, normals @ icp.mri_T_base[:3, :3], params.min_points,
                                 params.min_eigenvalue)

@@ -5,8 +5,9 @@ of ``rbus bench register``). It does not simulate ultrasound: it places the prob
 raster, presses it in by a known indentation, and records what the registration reads from a scan —
 the tracked ``base_T_probe`` (with tracking noise), a confidence map whose top rows say which scan lines
 touch the skin, and the measured per-line indentation (with noise) — plus the truth under
-``/ground_truth``. Geometry per line is exact: the rest (undeformed) skin under each line is found by
-ray casting along the probe axis, so a line couples where the flat face reaches past the rest skin.
+``/ground_truth``. Geometry per line is exact: the indentation of a line is its face point's depth below
+the rest (undeformed) skin, to the nearest skin point (Embree signed distance), and a line couples where
+the flat face reaches past the rest skin.
 """
 
 from __future__ import annotations
@@ -122,16 +123,14 @@ def raster_poses(vertices: np.ndarray, faces: np.ndarray, params: SyntheticScanP
 
 def line_indentation(vertices: np.ndarray, faces: np.ndarray, phantom_T_probe: np.ndarray,
                      line_x_m: np.ndarray) -> np.ndarray:
-    """Per scan line, how far the face has pushed past the rest skin along the probe axis (N, W) m;
-    negative where the face does not reach the skin (no coupling), -inf where the line misses it."""
+    """Per scan line, the depth of its face point below the rest skin, to the nearest skin point (as the
+    scan loop's contact model measures it), (N, W) m; negative outside the skin (a gap: no coupling)."""
     scene = _raycast_scene(vertices, faces)
     face = np.zeros((len(line_x_m), 3))
     face[:, 0] = line_x_m
-    back = 0.03                                            # start rays this far outside the face
-    origins = np.einsum("nij,wj->nwi", phantom_T_probe[:, :3, :3], face - [0, 0, back]) + phantom_T_probe[:, None, :3, 3]
-    axis = np.broadcast_to(phantom_T_probe[:, None, :3, 2], origins.shape)
-    t, _ = _first_hit(scene, origins.reshape(-1, 3), axis.reshape(-1, 3))
-    return (back - t).reshape(origins.shape[:2])
+    points = np.einsum("nij,wj->nwi", phantom_T_probe[:, :3, :3], face) + phantom_T_probe[:, None, :3, 3]
+    signed = scene.compute_signed_distance(o3d.core.Tensor(points.reshape(-1, 3).astype(np.float32))).numpy()
+    return -signed.astype(float).reshape(points.shape[:2])
 
 
 def confidence_from_coupling(coupled: np.ndarray, probe: ProbeParams) -> np.ndarray:

@@ -17,7 +17,7 @@ from registration.skin_target import SkinTarget
 
 def _contacts(points: np.ndarray, outward: np.ndarray) -> ContactPoints:
     n = len(points)
-    return ContactPoints(points, -outward, np.arange(n), np.zeros(n, int), np.zeros(n), "none", 1.0)
+    return ContactPoints(points, points, -outward, np.arange(n), np.zeros(n, int), np.zeros(n), "none", 1.0)
 
 
 def _flat_patch(rng, n=600):

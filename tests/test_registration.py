@@ -11,7 +11,7 @@ import pytest
 from acquisition.probe import ProbeParams
 from pipeline import se3
 from registration import metrics
-from registration.contact_points import ContactError, contact_points, face_points, line_coupling
+from registration.contact_points import ContactError, contact_points, face_points, line_coupling, shift_along_normals
 from registration.montecarlo import run_montecarlo
 from registration.register import RegisterParams, evaluate, register_scan, thin
 from registration.skin_target import SkinTarget
@@ -89,16 +89,21 @@ def test_measured_indentation_is_accounted_for(ellipsoid_target):
 
 
 def test_contact_points_lie_on_the_rest_skin_without_noise(ellipsoid_case, ellipsoid_target):
-    """With exact tracking and indentation, every coupled line's shifted face point lies on the mesh
-    (checked by Embree distances, not by the ray casts that made the scan)."""
+    """With exact tracking and indentation, each coupled line's face point shifted back by its indentation
+    along the skin normal lies on the mesh; along the probe axis (the guess before registration) nearly."""
     quiet = SyntheticScanParams(frame_spacing_m=0.01, tracking_noise_m=0.0, tracking_noise_rad=0.0, indentation_noise_m=0.0)
     case = default_case(np.random.default_rng(6), "ellipsoid", quiet)
+    phantom_T_base = se3.inv(case.true_base_T_phantom)
     contacts = contact_points(case.scan, line_stride=1)
-    d = ellipsoid_target.distance(se3.apply(se3.inv(case.true_base_T_phantom), contacts.points_m))
-    assert len(contacts) > 1000 and d.max() < 2e-5
+    assert len(contacts) > 1000
+    along_axis = ellipsoid_target.distance(se3.apply(phantom_T_base, contacts.points_m))
+    assert np.percentile(along_axis, 95) < 2e-4
+    _, normals = ellipsoid_target.closest(se3.apply(phantom_T_base, contacts.face_m))
+    exact = shift_along_normals(contacts, normals @ phantom_T_base[:3, :3])
+    assert ellipsoid_target.distance(se3.apply(phantom_T_base, exact.points_m)).max() < 2e-5
     raw = contact_points(case.scan, line_stride=1, correct_indentation=False)
     assert raw.indentation_source == "none"
-    inside = ellipsoid_target.distance(se3.apply(se3.inv(case.true_base_T_phantom), raw.points_m))
+    inside = ellipsoid_target.distance(se3.apply(phantom_T_base, raw.points_m))
     assert np.median(inside) > 5e-4          # the face points are pressed ~1-3 mm into the skin
 
 
