@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from acquisition.tissue import LABEL, TissueModel
 from acquisition.trajectory import Phase
@@ -30,7 +31,6 @@ PLAN_FILE, SCAN_FILE, VOLUME_FILE, REGISTRATION_FILE = "plan.h5", "scan.h5", "vo
 STAGE_FILES = {"plan": PLAN_FILE, "scan": SCAN_FILE, "reconstruct": VOLUME_FILE, "register": REGISTRATION_FILE}
 # Labels that are not breast tissue: the chest wall (muscle, bone) above the breast, air and coupling gel.
 NOT_BREAST = tuple(LABEL[name] for name in ("air", "gel", "muscle", "bone"))
-_TISSUE_SLAB_VOXELS = 2_000_000   # coverage: tissue voxels mapped into the volume per batch
 
 
 def plan_tilt_height(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
@@ -121,8 +121,9 @@ def breast_mask(tissue: TissueModel) -> np.ndarray:
 
 def tissue_coverage(volume: Volume, tissue: TissueModel, base_T_phantom: np.ndarray) -> dict:
     """Fraction of the breast tissue voxels (at the true pose ``base_T_phantom``) inside the volume's hit
-    mask, and inside hit-or-filled voxels; tissue voxel centres go to the nearest volume voxel. Only the
-    tissue voxels in the volume's bounding box (seen in the phantom frame) are mapped.
+    mask, and inside hit-or-filled voxels: the masks are sampled at the tissue voxel centres within the
+    volume's box (nearest volume voxel, ``scipy.ndimage.affine_transform`` of order 0); tissue outside
+    the volume is not covered.
 
     Returns ``{"tissue_voxels", "tissue_volume_m3", "coverage", "coverage_with_filled"}``.
     """
@@ -130,26 +131,25 @@ def tissue_coverage(volume: Volume, tissue: TissueModel, base_T_phantom: np.ndar
     breast = breast_mask(tissue)
     n = int(breast.sum())
     volume_T_phantom = se3.inv(volume.base_T_volume) @ base_T_phantom
+    # Tissue index (i, j, k) -> volume index: (volume_T_phantom @ (origin + index * spacing)) / volume spacing.
+    spacing = np.asarray(volume.spacing_m, float)
+    rotation = volume_T_phantom[:3, :3] * tissue.spacing_m[None, :] / spacing[:, None]
+    offset = (volume_T_phantom[:3, :3] @ tissue.origin_m + volume_T_phantom[:3, 3]) / spacing
+    # Only the tissue voxels in the volume's box (its outer voxel faces), one voxel of margin.
     shape_xyz = np.array(volume.data.shape[::-1])
-    # The volume's box (half a voxel beyond the outer centres) in tissue voxel indices, one voxel of margin.
-    corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
-    box_m = (corners * shape_xyz - 0.5) * volume.spacing_m
-    box_ijk = tissue.voxel_coordinates(se3.apply(se3.inv(volume_T_phantom), box_m))
-    lo = np.clip(np.floor(box_ijk.min(axis=0)).astype(int) - 1, 0, tissue.shape_xyz)
-    hi = np.clip(np.ceil(box_ijk.max(axis=0)).astype(int) + 2, 0, tissue.shape_xyz)
-    tissue_kji = np.argwhere(breast[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]]) + lo[::-1]
-    known = volume.mask | (volume.filled if volume.filled is not None else False)
-    hit = filled_or_hit = 0
-    for start in range(0, len(tissue_kji), _TISSUE_SLAB_VOXELS):
-        kji = tissue_kji[start:start + _TISSUE_SLAB_VOXELS]
-        phantom_m = tissue.origin_m + kji[:, ::-1] * tissue.spacing_m
-        ijk = np.rint(se3.apply(volume_T_phantom, phantom_m) / volume.spacing_m).astype(np.int64)
-        inside = np.all((ijk >= 0) & (ijk < shape_xyz), axis=1)
-        i, j, k = ijk[inside].T
-        hit += int(volume.mask[k, j, i].sum())
-        filled_or_hit += int(known[k, j, i].sum())
+    corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)]) * shape_xyz - 0.5
+    box = np.linalg.solve(rotation, (corners - offset).T).T
+    lo = np.clip(np.floor(box.min(axis=0)).astype(int) - 1, 0, tissue.shape_xyz)
+    hi = np.clip(np.ceil(box.max(axis=0)).astype(int) + 2, 0, tissue.shape_xyz)
+    filled = volume.filled if volume.filled is not None else np.zeros(volume.data.shape, bool)
+    state = np.where(volume.mask, 2, np.where(filled, 1, 0)).astype(np.uint8)   # 2 hit, 1 filled, 0 neither
+    # Arrays are (Z, Y, X): reverse the axes of the (x, y, z) map.
+    sampled = ndimage.affine_transform(state, rotation[::-1, ::-1], (rotation @ lo + offset)[::-1],
+                                       output_shape=tuple((hi - lo)[::-1]), order=0, mode="grid-constant", cval=0)
+    inside = breast[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]]
+    hit, known = (int(np.count_nonzero((sampled >= level) & inside)) for level in (2, 1))
     return {"tissue_voxels": n, "tissue_volume_m3": float(n * np.prod(tissue.spacing_m)),
-            "coverage": hit / n if n else 0.0, "coverage_with_filled": filled_or_hit / n if n else 0.0}
+            "coverage": hit / n if n else 0.0, "coverage_with_filled": known / n if n else 0.0}
 
 
 def volume_figures(volume: Volume) -> dict:

@@ -16,6 +16,7 @@ from acquisition.trajectory import Phase
 from pipeline import cli, se3
 from pipeline.config import load_config
 from pipeline.params import to_dict
+from pipeline.benchmarks.coverage import mapped_coverage
 from pipeline.report import write_report
 from pipeline.store.plan import Plan, write_plan
 from pipeline.store.scan import ScanWriter
@@ -204,6 +205,7 @@ def test_tissue_coverage_known_case():
     assert out["tissue_volume_m3"] == pytest.approx(2000 * spacing ** 3)
     assert out["coverage"] == pytest.approx(0.5, abs=0.01)      # voxel centres at +-0.5 mm: exact split
     assert out["coverage_with_filled"] == pytest.approx(1.0, abs=0.01)  # every voxel hit or filled
+    assert mapped_coverage(volume, tissue, base_T_phantom) == out["coverage"]   # the NumPy point mapping
     # At a pose 5 cm away the block is outside the volume.
     assert tissue_coverage(volume, tissue, se3.make(translation=[0.05, 0, 0]) @ base_T_phantom)["coverage"] == 0.0
     # A volume (every voxel hit) whose box ends at phantom x = -0.15 mm holds the block's half x < 0 only:
