@@ -150,3 +150,14 @@ def test_loss_of_contact_stops_the_scan_safely(world):
     assert result.stop_reason.startswith("contact lost")
     assert max(f["adj_z_m"] for f in frames) == pytest.approx(0.01, abs=1e-3)
     _limits_held(control, loop)
+
+
+def test_a_sudden_shift_into_the_probe_stays_within_the_energy_budget(world):
+    loop, result, frames, control = _scan(world, faults=dict(phantom_shift_m=(0.0, 0.0, -0.008), phantom_shift_at_s=0.6))
+    assert result.stop_reason == "completed"
+    saip = loop.session.controller.params
+    spring_force_bound = np.sqrt(2 * max(saip.translational_stiffness_n_per_m) * saip.max_energy_j)
+    after = [f for f in frames if f["phase"] == Phase.SCAN and f["time"] >= loop.faults.scan_start_s + 0.6]
+    assert max(f["contact_force_n"] for f in frames) < 1.5 * spring_force_bound
+    assert after[-1]["adj_z_m"] < after[0]["adj_z_m"]      # the servo backs off the compressed tissue
+    _limits_held(control, loop)
