@@ -49,23 +49,24 @@ def _plan() -> Plan:
                 surface_name="triangle")
 
 
-def _write_scan(path: Path, config: dict) -> None:
+def _write_scan(path: Path, config: dict, complete: bool = True) -> None:
     frame_fields = {"c_mean": ((), np.float64), "contact_force_n": ((), np.float64), "phase": ((), np.float64),
                     "contact_fraction": ((), np.float64)}
     control_fields = {name: ((), np.float64) for name in ("time", "total_energy_j", "motion_power_w", "lambda",
                                                             "beta")}
     control_fields["tank_energy_j"] = ((7,), np.float64)
-    with ScanWriter(path, (6, 4), np.eye(4), (1e-3, 1e-3), frame_fields=frame_fields, control_fields=control_fields,
-                    attrs={"config": config, "stop_reason": "completed"},
-                    ground_truth={"base_T_phantom": BASE_T_PHANTOM}) as w:
-        for i, (force, phase, c) in enumerate(zip(FORCES_N, PHASES, C_MEAN)):
-            w.append_frame({"image": np.full((6, 4), 10 * i, np.uint8), "base_T_probe": np.eye(4),
-                            "time": 0.1 * i, "c_mean": c, "contact_force_n": force, "phase": int(phase),
-                            "contact_fraction": 0.5})
-        for i, energy in enumerate(ENERGY_J):
-            w.append_control({"time": 0.2 * i, "total_energy_j": energy, "motion_power_w": [0.1, 0.7, 0.3, 0.2, 0.1][i],
-                              "lambda": [1, 1, 0.5, 1, 1][i], "beta": [1, 1, 1, 2.0, 1][i],
-                              "tank_energy_j": np.full(7, 1.0) - 0.1 * i})
+    w = ScanWriter(path, (6, 4), np.eye(4), (1e-3, 1e-3), frame_fields=frame_fields, control_fields=control_fields,
+                   attrs={"config": config, "stop_reason": "completed"},
+                   ground_truth={"base_T_phantom": BASE_T_PHANTOM})
+    for i, (force, phase, c) in enumerate(zip(FORCES_N, PHASES, C_MEAN)):
+        w.append_frame({"image": np.full((6, 4), 10 * i, np.uint8), "base_T_probe": np.eye(4),
+                        "time": 0.1 * i, "c_mean": c, "contact_force_n": force, "phase": int(phase),
+                        "contact_fraction": 0.5})
+    for i, energy in enumerate(ENERGY_J):
+        w.append_control({"time": 0.2 * i, "total_energy_j": energy, "motion_power_w": [0.1, 0.7, 0.3, 0.2, 0.1][i],
+                          "lambda": [1, 1, 0.5, 1, 1][i], "beta": [1, 1, 1, 2.0, 1][i],
+                          "tank_energy_j": np.full(7, 1.0) - 0.1 * i})
+    w.close(complete=complete)
 
 
 def _write_volume(path: Path, mask: np.ndarray, origin_m, spacing_m: float) -> None:
@@ -180,6 +181,14 @@ def test_unreadable_file_is_named(run_dir):
     assert re.search(r"`scan.h5` could not be read: StoreError: .*not a readable HDF5 file", text)
     # coverage needs the scan's true pose: the volume section says why it has none
     assert "not available: the true phantom pose is unknown" in _row(text, "coverage")
+
+
+def test_interrupted_scan_is_flagged(tmp_path):
+    _write_scan(tmp_path / "scan.h5", {}, complete=False)
+    text = write_report(tmp_path).read_text()
+    assert "8 recorded (5 along the path), INTERRUPTED" in _row(text, "frames |")
+    assert "max 5.50 N" in _row(text, "contact force")
+    assert "limit" not in _row(text, "energy peak")     # no @config: the limits are unknown, not guessed
 
 
 def test_tissue_coverage_known_case():
