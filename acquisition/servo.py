@@ -54,12 +54,15 @@ class ServoParams:
     max_rate_theta_rad_s: float = param(0.5, lo=1e-3, hi=5.0, doc="largest rotation adjustment rate, rad/s")
     max_translation_m: float = param(0.025, lo=0.0, hi=0.1, doc="largest deviation from the reference, m")
     max_rotation_rad: float = param(0.35, lo=0.0, hi=1.5, doc="largest rotation away from the reference, rad")
-    min_contact_confidence: float = param(0.15, lo=0.0, hi=1.0,
-                                          doc="pd_ff: below this mean confidence the angle is not trusted")
+    no_contact_confidence: float = param(0.5, lo=0.0, hi=1.0,
+                                         doc="pd_ff: mean confidence of a probe in air (angle not trusted)")
+    min_contact_confidence: float = param(0.7, lo=0.0, hi=1.0,
+                                          doc="pd_ff: from this mean confidence on the angle is fully trusted")
 
     def validate(self) -> None:
-        if self.c_set <= self.min_contact_confidence and self.controller == "pd_ff":
-            raise ValueError(f"c_set {self.c_set} must exceed min_contact_confidence {self.min_contact_confidence}")
+        if not self.no_contact_confidence < self.min_contact_confidence:
+            raise ValueError(f"no_contact_confidence {self.no_contact_confidence} must be below "
+                             f"min_contact_confidence {self.min_contact_confidence}")
 
 
 @dataclass(frozen=True)
@@ -151,7 +154,8 @@ class VisualServo:
         rate_theta = p.kp_theta * (e_theta + p.k3_theta * e_theta**3)
         if p.controller == "pd_ff":
             # Without contact the barycentre carries no orientation information: hold the angle.
-            trust = np.clip(features.c_mean / p.min_contact_confidence, 0.0, 1.0)
+            trust = np.clip((features.c_mean - p.no_contact_confidence)
+                            / (p.min_contact_confidence - p.no_contact_confidence), 0.0, 1.0)
             rate_theta *= trust
             kd_theta *= trust
             rate_z += feedforward_rate[0]

@@ -71,20 +71,20 @@ def test_deviation_is_limited():
 
 
 def _plant_confidence(z_adj: float, theta_adj: float, surface_depth: float, surface_tilt: float) -> np.ndarray:
-    """A kinematic plant: a flat skin at ``surface_depth`` below the reference face, tilted by
-    ``surface_tilt`` in the image plane. Lines whose face point is pressed in are bright, with a
-    confidence that lasts deeper the harder they press; lines in air are dark below the top row."""
-    adj = adjustment(0.0, 0.0, 0.0)
+    """A kinematic plant shaped like the simulator's maps: a flat skin at ``surface_depth`` below the
+    reference face, tilted by ``surface_tilt`` in the image plane. A line whose face point is within the
+    0.5 mm gel gap of the skin (or pressed in) keeps its confidence deep (~0.97 over the top 25 mm); a
+    line in air loses it within ~2 cm (~0.57)."""
+    adj = np.eye(4)
     adj[:3, :3] = Rotation.from_rotvec([0, theta_adj, 0]).as_matrix()
     adj[2, 3] = z_adj
     face = np.zeros((PROBE.columns, 3))
     face[:, 0] = PROBE.line_x_m()
     face_ref = se3.apply(adj, face)
     skin_z = surface_depth + np.tan(surface_tilt) * face_ref[:, 0]
-    press = face_ref[:, 2] - skin_z
-    depth = PROBE.row_z_m()
-    decay = np.where(press > 0, 0.01 + 2.0 * press, 1e-4)
-    conf = np.exp(-depth[:, None] / decay[None, :])
+    coupled = face_ref[:, 2] - skin_z > -0.5e-3
+    decay = np.where(coupled, 0.4, 0.02)
+    conf = np.exp(-PROBE.row_z_m()[:, None] / decay[None, :])
     conf[0] = 1.0
     return conf
 
@@ -98,12 +98,11 @@ def test_servo_finds_contact_and_aligns_with_a_tilted_skin(controller):
     history = []
     for _ in range(24 * 8):
         x, z, theta = planar_parameters(servo.ref_T_adj)
-        conf = _plant_confidence(z, theta, 0.004, tilt)
-        f = servo_features(conf, PROBE, rows, params.c_set)
+        f = servo_features(_plant_confidence(z, theta, 0.004, tilt), PROBE, rows, params.c_set)
         servo.step(f, 1 / 24)
-        history.append((f.c_mean, f.e_theta_rad, theta))
-    c_mean, e_theta, theta = history[-1]
-    assert abs(c_mean - params.c_set) < 0.1
-    assert abs(e_theta) < 0.05
+        history.append((f.c_mean, theta))
+    last = np.array(history[-48:])   # the last 2 s
+    # contact found and kept: the top section reads mostly like full contact, rarely like air
+    assert np.mean(last[:, 0] > 0.8) > 0.8 and last[:, 0].mean() > params.c_set - 0.05
     # the skin is deeper on +x, so the +x end must turn into tissue: theta = -tilt
-    assert theta == pytest.approx(-tilt, abs=0.03)
+    assert last[:, 1].mean() == pytest.approx(-tilt, abs=0.02)
