@@ -2,7 +2,8 @@
 
 Three rates, one simulated clock:
 
-- physics (``robot.step``) at the simulation step (1 kHz by default), probe-tissue contact included;
+- physics at the simulation step (1 kHz by default, probe-tissue contact every step), run by the
+  FRI-like robot while it holds the commanded torques for one period;
 - the SAIP controller at the FRI period (5 ms): it reads the measured joints and returns torques for
   the desired pose ``base_T_vs = base_T_ref · ref_T_adj``;
 - imaging at 24 Hz: the contact model's per-line indentation goes to the ultrasound simulator, the
@@ -10,8 +11,9 @@ Three rates, one simulated clock:
   its measured pose (forward kinematics of the measured joints plus tracking noise) is appended to
   ``scan.h5``.
 
-The loop only talks to the robot through an FRI-like interface (measure, send torques, advance) and to
-the scanner through an image source, as it would on hardware. Safety stops (lift off and retract): the
+The loop talks to the robot through the FRI-like interface (read joints, command torques for one
+period), the controller and the robot model (forward kinematics), and to the scanner through an image
+source, as it would on hardware; only the simulated scanner and the faults read simulation truth. Safety stops (lift off and retract): the
 image feed is not live for longer than ``image_timeout_s``; or, with the servo on, contact is lost for
 longer than ``contact_timeout_s`` while the servo is already at its deviation bound.
 """
@@ -58,7 +60,8 @@ class ScanParams:
 
 @dataclass
 class ScanResult:
-    """What a finished (or stopped) scan reports."""
+    """What a finished (or stopped) scan reports: why it stopped, frames recorded, simulated time and the
+    SCAN-phase series the experiment table uses (:data:`acquisition.experiment_table.SUMMARY_FIELDS`)."""
 
     stop_reason: str
     n_frames: int
