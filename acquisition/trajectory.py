@@ -33,13 +33,13 @@ class TrajectoryParams:
     """Timing of the scan phases and the scan speed."""
 
     scan_speed_m_s: float = param(0.01, lo=1e-4, hi=0.1, doc="speed of the reference along the path, m/s")
-    approach_height_m: float = param(0.03, lo=0.0, hi=0.3, doc="hover distance before the first waypoint, m")
-    approach_duration_s: float = param(2.0, lo=0.1, hi=60.0, doc="time from the start pose to the hover pose, s")
+    approach_height_m: float = param(0.015, lo=0.0, hi=0.3, doc="hover distance before the first waypoint, m")
+    approach_duration_s: float = param(1.5, lo=0.1, hi=60.0, doc="time from the start pose to the hover pose, s")
     descend_speed_m_s: float = param(0.015, lo=1e-3, hi=0.2, doc="speed of the descent to contact, m/s")
     settle_s: float = param(0.5, lo=0.0, hi=30.0, doc="dwell at the first waypoint before scanning, s")
-    lift_height_m: float = param(0.03, lo=0.0, hi=0.3, doc="lift-off distance along the probe axis, m")
+    lift_height_m: float = param(0.015, lo=0.0, hi=0.3, doc="lift-off distance along the probe axis, m")
     lift_speed_m_s: float = param(0.02, lo=1e-3, hi=0.2, doc="lift-off speed, m/s")
-    retract_duration_s: float = param(2.0, lo=0.1, hi=60.0, doc="time from the lifted pose to the start pose, s")
+    retract_duration_s: float = param(1.5, lo=0.1, hi=60.0, doc="time from the lifted pose to the start pose, s")
 
 
 class Phase(enum.IntEnum):
