@@ -17,8 +17,8 @@ mode "B", sink mode "all"):
 The Dirichlet problem is symmetric positive definite with conductances spanning five decades, so it
 is solved with conjugate gradients preconditioned by a multigrid V-cycle built for its shape: damped
 Jacobi on whole columns (each column is a tridiagonal solve, exact along the beam, where the coupling
-is strongest), coarsened by merging neighbouring columns pairwise (the Galerkin operator of a graph
-Laplacian under aggregation is again an 8-connected graph Laplacian) down to one column, whose
+is strongest), coarsened by merging neighbouring columns in groups of four (the Galerkin operator of a
+graph Laplacian under aggregation is again an 8-connected graph Laplacian) down to one column, whose
 tridiagonal solve is exact. The grid layout and buffers are built once per image shape; a
 :class:`ConfidenceMapper` also keeps its last solution, so a stream of similar frames starts each solve
 from the previous map.
@@ -36,6 +36,7 @@ CONDUCTANCE_FLOOR = 1e-5  # added to every edge conductance by the reference (it
 N_FIELDS = 7  # per level: n, e, d, a (edge conductances), diag, inv_pivot, multiplier
 N_VECTORS = 4  # per level: right-hand side, solution, residual scratch, sweep scratch
 SMOOTHING_DAMPING = 0.8  # line-Jacobi damping; < 1 keeps the V-cycle positive definite
+AGGREGATE = 4  # columns merged into one per coarser level (measured: fewer, cheaper cycles than 2)
 _NJIT = dict(cache=True, nogil=True, boundscheck=False, fastmath=True)
 
 
@@ -138,8 +139,9 @@ def _checked(image) -> np.ndarray:
 class _Grid:
     """Buffers of the multigrid hierarchy for one image shape.
 
-    Level l has the image's H rows and w_l columns (w_0 = W, w_{l+1} = ceil(w_l / 2), down to 1), stored
-    row-major as (H, w_l + 2) with a zero column on each side; rows 0 and H-1 are the (zero) Dirichlet rows.
+    Level l has the image's H rows and w_l columns (w_0 = W, w_{l+1} = ceil(w_l / AGGREGATE), down
+    to 1), stored row-major as (H, w_l + 2) with a zero column on each side; rows 0 and H-1 are the
+    (zero) Dirichlet rows.
     All levels of one quantity live in one flat array at ``offsets[l]``.
     """
 
@@ -148,7 +150,7 @@ class _Grid:
         self.height, width = shape
         widths = [width]
         while widths[-1] > 1:
-            widths.append((widths[-1] + 1) // 2)
+            widths.append((widths[-1] + AGGREGATE - 1) // AGGREGATE)
         self.widths = np.array(widths, dtype=np.int64)
         sizes = self.height * (self.widths + 2)
         self.offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
@@ -266,7 +268,7 @@ def _assemble_fine(cond, fields, vectors, offsets, rhs):
 
 @numba.njit(**_NJIT)
 def _setup(fields, offsets, widths, height):
-    """Coarse operators by pairwise column aggregation (Galerkin) and the column factorisations."""
+    """Coarse operators by column aggregation (Galerkin) and the column factorisations."""
     for lv in range(len(widths)):
         if lv > 0:
             _coarsen(fields, offsets, widths, height, lv - 1)
@@ -286,7 +288,12 @@ def _setup(fields, offsets, widths, height):
 
 @numba.njit(**_NJIT)
 def _coarsen(fields, offsets, widths, height, lv):
-    """Level lv+1 = P' A_lv P with P merging columns 2k-1 and 2k of level lv into column k."""
+    """Level lv+1 = P' A_lv P, P merging the AGGREGATE columns (k-1) AGGREGATE + 1 ... of level lv into k.
+
+    Under aggregation a graph Laplacian stays one: the coarse conductance between two aggregates is the
+    sum of the fine ones joining them, and the coarse diagonal is the fine diagonals' sum less twice the
+    conductances inside the aggregate.
+    """
     fn = _level(fields[0], offsets, widths, height, lv)
     fe = _level(fields[1], offsets, widths, height, lv)
     fd = _level(fields[2], offsets, widths, height, lv)
@@ -297,16 +304,20 @@ def _coarsen(fields, offsets, widths, height, lv):
     cd = _level(fields[2], offsets, widths, height, lv + 1)
     ca = _level(fields[3], offsets, widths, height, lv + 1)
     cdg = _level(fields[4], offsets, widths, height, lv + 1)
-    wc = widths[lv + 1]
     for r in range(height):
-        for k in range(1, wc + 1):
-            c1 = 2 * k - 1
-            c2 = c1 + 1  # the padding column when level lv has an odd width: all zeros
-            cn[r, k] = fn[r, c1] + fn[r, c2] + fd[r, c2] + (fa[r - 1, c2] if r > 0 else 0.0)
-            ce[r, k] = fe[r, c1]
-            cd[r, k] = fd[r, c1]
-            ca[r, k] = fa[r, c1]
-            cdg[r, k] = fdg[r, c1] + fdg[r, c2] - 2.0 * fe[r, c2]
+        for k in range(1, widths[lv + 1] + 1):
+            first = (k - 1) * AGGREGATE + 1
+            north = fn[r, first]
+            diag = fdg[r, first]
+            for c in range(first + 1, min(first + AGGREGATE, widths[lv] + 1)):
+                # edges inside the aggregate: vertical ones (and the two diagonals) join rows r-1 and r
+                north += fn[r, c] + fd[r, c] + (fa[r - 1, c] if r > 0 else 0.0)
+                diag += fdg[r, c] - 2.0 * fe[r, c]
+            cn[r, k] = north
+            cdg[r, k] = diag
+            ce[r, k] = fe[r, first]  # the edges into the aggregate on the left are those of its first column
+            cd[r, k] = fd[r, first]
+            ca[r, k] = fa[r, first]
 
 
 @numba.njit(**_NJIT)
@@ -363,7 +374,7 @@ def _smooth(fields, offsets, widths, height, lv, b, x, t, from_zero, omega):
 @numba.njit(**_NJIT)
 def _vcycle(fields, vectors, offsets, widths, height, r0, z0):
     """z0 = B r0, B one symmetric V-cycle: damped line Jacobi before and after the coarse correction,
-    pairwise column aggregation, an exact column solve on the one-column level."""
+    column aggregation, an exact column solve on the one-column level."""
     nlev = len(widths)
     b = _level(vectors[0], offsets, widths, height, 0)
     b[:] = r0
@@ -376,10 +387,10 @@ def _vcycle(fields, vectors, offsets, widths, height, r0, z0):
         _smooth(fields, offsets, widths, height, lv, b, x, t, True, SMOOTHING_DAMPING)
         _matvec(fields, offsets, widths, height, lv, x, res)
         bc = _level(vectors[0], offsets, widths, height, lv + 1)
+        bc[:] = 0.0
         for r in range(1, height - 1):
-            for k in range(1, widths[lv + 1] + 1):
-                c1 = 2 * k - 1
-                bc[r, k] = (b[r, c1] - res[r, c1]) + (b[r, c1 + 1] - res[r, c1 + 1])
+            for c in range(1, widths[lv] + 1):
+                bc[r, (c - 1) // AGGREGATE + 1] += b[r, c] - res[r, c]
     last = nlev - 1
     x = _level(vectors[1], offsets, widths, height, last)
     x[:] = 0.0
@@ -392,7 +403,7 @@ def _vcycle(fields, vectors, offsets, widths, height, r0, z0):
         xc = _level(vectors[1], offsets, widths, height, lv + 1)
         for r in range(1, height - 1):
             for c in range(1, widths[lv] + 1):
-                x[r, c] += xc[r, (c + 1) // 2]
+                x[r, c] += xc[r, (c - 1) // AGGREGATE + 1]
         _smooth(fields, offsets, widths, height, lv, b, x, t, False, SMOOTHING_DAMPING)
     z0[:] = _level(vectors[1], offsets, widths, height, 0)
 
