@@ -45,8 +45,8 @@ _RECORD_CONTROL_PERIOD_S = 0.02
 def prepare(config: RunConfig, plan: Plan, tissue, base_T_phantom: np.ndarray, seed: int) -> ClosedLoopScan:
     """Everything one scan needs, after the reachability check. ``base_T_phantom`` is the TRUE pose."""
     probe = ProbeParams()
-    session = RobotSession(tissue, base_T_phantom, probe, saip=getattr(config, "saip", None),
-                           contact=getattr(config, "contact", None), scene=getattr(config, "scene", None))
+    session = RobotSession(tissue, base_T_phantom, probe, saip=config.saip, contact=config.contact,
+                           scene=config.scene)
     waypoints = plan.base_T_probe
     start = along_axis(waypoints[0], -(config.trajectory.approach_height_m + config.scan.start_clearance_m))
     bound = config.servo.max_translation_m if config.servo.enabled else 0.0
