@@ -28,7 +28,7 @@ import rerun as rr
 
 from acquisition.experiment_table import MODES, banded, experiment_table, plot_figures, write_table
 from acquisition.placement import true_base_T_phantom
-from acquisition.tissue_models import TissueParams, load_tissue_model
+from acquisition.tissue_models import load_tissue_model
 from pipeline import se3
 from pipeline.params import param
 from pipeline.progress import say
@@ -63,7 +63,8 @@ class ExperimentParams:
     keep_scans: bool = param(False, doc="keep every scan's scan.h5 under DIR/scans (large)")
 
 
-def _plans(config: "RunConfig", tissue, out_dir: Path, params: ExperimentParams) -> tuple[dict[int, Path], np.ndarray]:
+def _plans(config: "RunConfig", tissue, out_dir: Path, params: ExperimentParams) -> dict[int, Path]:
+    """The four variants planned at the assumed pose (the true one with the unknown calibration error)."""
     from pipeline.stages.plan import make_plan
 
     truth = true_base_T_phantom(config.placement)
@@ -75,7 +76,7 @@ def _plans(config: "RunConfig", tissue, out_dir: Path, params: ExperimentParams)
         plan = make_plan(tissue.surface_vertices_m, tissue.surface_faces, dataclasses.replace(config.plan, variant=k),
                          assumed, surface_name=tissue.name, true_base_T_phantom=truth)
         files[k] = write_plan(out_dir / "plans" / f"path{k}.h5", plan)
-    return files, truth
+    return files
 
 
 def scan_one(config: "RunConfig", plan_file: str, path: int, mode: str, repetition: int, placement_mm: float,
@@ -110,7 +111,7 @@ def run_experiment(config: "RunConfig", out_dir: str | Path, params: ExperimentP
     out_dir.mkdir(parents=True, exist_ok=True)
     config = dataclasses.replace(config, tissue=dataclasses.replace(config.tissue, kind="paper_phantom"))
     tissue = load_tissue_model(config)
-    plan_files, _ = _plans(config, tissue, out_dir, params)
+    plan_files = _plans(config, tissue, out_dir, params)
     modes = [m for m in MODES if m != "with_pd_ff" or params.better_controller]
     tasks = []
     for k in params.paths:
