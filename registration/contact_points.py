@@ -73,15 +73,21 @@ def face_points(probe_T_image: np.ndarray, columns: int) -> np.ndarray:
     return (pixels @ T.T)[:, :3]
 
 
-def line_coupling(confidence: np.ndarray, probe_T_image: np.ndarray, top_depth_m: float,
+def line_coupling(confidence: np.ndarray, probe_T_image: np.ndarray, band_m: tuple[float, float],
                   threshold: float) -> np.ndarray:
-    """Which scan lines touch the skin: mean confidence of the rows within ``top_depth_m`` of the face,
-    per column, above ``threshold``. ``confidence`` (N, H, W) in [0, 1]; returns (N, W) bool."""
+    """Which scan lines touch the skin: mean confidence of the rows between depths ``band_m`` (m under
+    the face), per column, above ``threshold``. ``confidence`` (N, H, W) in [0, 1]; returns (N, W) bool.
+
+    The band starts below the face because a confidence map is ~1 at the top of every line, coupled or
+    not (the transducer is its boundary condition); an uncoupled line's confidence falls off within
+    millimetres, a coupled one's keeps high through the skin and fat.
+    """
     if confidence.ndim != 3:
         raise ContactError(f"/frames/confidence must be (frames, rows, columns), got shape {confidence.shape}")
     row_pitch_m = float(np.linalg.norm(np.asarray(probe_T_image, float)[:3, 1]))
-    rows = int(np.clip(np.ceil(top_depth_m / row_pitch_m), 1, confidence.shape[1]))
-    return confidence[:, :rows, :].mean(axis=1) > threshold
+    first = int(np.clip(np.floor(band_m[0] / row_pitch_m), 0, confidence.shape[1] - 1))
+    last = int(np.clip(np.ceil(band_m[1] / row_pitch_m), first + 1, confidence.shape[1]))
+    return confidence[:, first:last, :].mean(axis=1) > threshold
 
 
 def measured_indentation(frames: dict[str, np.ndarray], n_frames: int, columns: int) -> tuple[np.ndarray, str]:
@@ -102,14 +108,14 @@ def measured_indentation(frames: dict[str, np.ndarray], n_frames: int, columns: 
     return np.zeros((n_frames, columns)), "none"
 
 
-def contact_points(scan: Scan, top_depth_m: float = 0.003, threshold: float = 0.5, line_stride: int = 1,
+def contact_points(scan: Scan, band_m: tuple[float, float] = (0.005, 0.015), threshold: float = 0.9, line_stride: int = 1,
                    correct_indentation: bool = True) -> ContactPoints:
     """Rest-skin points of every coupled scan line of ``scan`` (base frame, metres).
 
     Parameters
     ----------
     scan : a scan read by :func:`pipeline.store.scan.read_scan`; needs ``/frames/confidence``.
-    top_depth_m : depth of the band under the face whose mean confidence decides coupling, m.
+    band_m : depths (m) between which the mean confidence decides coupling (:func:`line_coupling`).
     threshold : mean confidence above which a line is coupled.
     line_stride : use every ``line_stride``-th scan line (the face is sampled finer than ICP needs).
     correct_indentation : shift each point back along the probe axis by the measured indentation;
@@ -120,7 +126,7 @@ def contact_points(scan: Scan, top_depth_m: float = 0.003, threshold: float = 0.
                            f"tell which scan lines touched the skin (rerun `rbus scan`)")
     confidence = scan.frames["confidence"]
     n, _, columns = confidence.shape
-    coupled = line_coupling(confidence, scan.probe_T_image, top_depth_m, threshold)
+    coupled = line_coupling(confidence, scan.probe_T_image, band_m, threshold)
     keep = np.zeros(columns, bool)
     keep[::line_stride] = True
     coupled &= keep[None, :]

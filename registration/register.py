@@ -1,5 +1,8 @@
-"""The registration of a scan to the MRI skin: contact points -> rigid ICP -> observability check, and its
-evaluation against simulation truth where there is some.
+"""The registration of a scan to the MRI skin, and its evaluation against simulation truth where there is some.
+
+Contact points (shifted back by the measured indentation along the probe axis) -> rigid ICP -> the
+points re-shifted along the MRI skin normal at the estimate (the direction scan.h5's indentation is
+measured in) and the fit refined, ``normal_passes`` times -> observability check at the result.
 
 When the contact points cannot fix all six degrees of freedom, the result says so and which directions,
 and the estimate keeps the assumed pose in those directions (too few points: the assumed pose entirely)
@@ -36,8 +39,9 @@ class RegisterParams:
     min_fitness: float = param(0.9, lo=0.0, hi=1.0, doc="auto start: below this fitness try the global start")
     target_spacing_m: float = param(0.001, lo=1e-4, hi=0.01, doc="spacing of the sampled MRI skin target, m")
     voxel_m: float = param(0.001, lo=0.0, hi=0.01, doc="voxel size the contact points are thinned to, m (0: none)")
-    top_depth_m: float = param(0.003, lo=1e-4, hi=0.05, doc="confidence band under the face that decides coupling, m")
-    coupling_threshold: float = param(0.5, lo=0.0, hi=1.0, doc="mean band confidence above which a line is coupled")
+    coupling_band_m: tuple[float, float] = param((0.005, 0.015), lo=0.0, hi=0.2,
+                                                 doc="depths under the face whose mean confidence decides coupling, m")
+    coupling_threshold: float = param(0.9, lo=0.0, hi=1.0, doc="mean band confidence above which a line is coupled")
     line_stride: int = param(4, lo=1, hi=256, doc="use every n-th scan line")
     correct_indentation: bool = param(True, doc="shift contact points back by the measured indentation")
     indentation_direction: str = param("normal", choices=("normal", "probe_axis"),
@@ -136,12 +140,16 @@ def register_contacts(contacts: ContactPoints, target: SkinTarget, assumed_mri_T
     return reg
 
 
+def scan_contacts(scan: Scan, params: RegisterParams = RegisterParams()) -> ContactPoints:
+    """The contact points of ``scan`` as ``params`` select them, thinned to ``params.voxel_m``."""
+    return thin(contact_points(scan, params.coupling_band_m, params.coupling_threshold, params.line_stride,
+                               params.correct_indentation), params.voxel_m)
+
+
 def register_scan(scan: Scan, target: SkinTarget, assumed_mri_T_base: np.ndarray | None,
                   params: RegisterParams = RegisterParams(), seed: int = 0) -> Registration:
     """Contact points of ``scan`` (thinned) registered to ``target``."""
-    contacts = contact_points(scan, params.top_depth_m, params.coupling_threshold, params.line_stride,
-                              params.correct_indentation)
-    return register_contacts(thin(contacts, params.voxel_m), target, assumed_mri_T_base, params, seed)
+    return register_contacts(scan_contacts(scan, params), target, assumed_mri_T_base, params, seed)
 
 
 def evaluate(registration: Registration, target: SkinTarget, true_base_T_phantom: np.ndarray | None = None,

@@ -134,10 +134,10 @@ def line_indentation(vertices: np.ndarray, faces: np.ndarray, phantom_T_probe: n
 
 
 def confidence_from_coupling(coupled: np.ndarray, probe: ProbeParams) -> np.ndarray:
-    """Confidence maps (N, H, W) float32 shaped like a linear probe's: coupled lines start near 1 and
-    decay with depth (attenuation), uncoupled lines stay near 0."""
+    """Confidence maps (N, H, W) float32 shaped like a random-walk confidence map's: 1 under the face on
+    every line, falling off slowly with depth on coupled lines and within millimetres on uncoupled ones."""
     depth = probe.row_z_m()[None, :, None]
-    return np.where(coupled[:, None, :], 0.95 * np.exp(-depth / 0.04), 0.03).astype(np.float32)
+    return np.where(coupled[:, None, :], np.exp(-depth / 0.15), np.exp(-depth / 0.01)).astype(np.float32)
 
 
 def synthetic_scan(vertices: np.ndarray, faces: np.ndarray, assumed_base_T_phantom: np.ndarray,

@@ -13,7 +13,7 @@ from pipeline import se3
 from registration import metrics
 from registration.contact_points import ContactError, contact_points, face_points, line_coupling, shift_along_normals
 from registration.montecarlo import run_montecarlo
-from registration.register import RegisterParams, evaluate, register_scan, thin
+from registration.register import RegisterParams, evaluate, register_scan, scan_contacts
 from registration.skin_target import SkinTarget
 from registration.synthetic_scan import SyntheticScanParams, default_case
 
@@ -37,8 +37,7 @@ def mri_case():
 
 
 def _contacts(case, **kw):
-    return thin(contact_points(case.scan, PARAMS.top_depth_m, PARAMS.coupling_threshold, PARAMS.line_stride, **kw),
-                PARAMS.voxel_m)
+    return scan_contacts(case.scan, dataclasses.replace(PARAMS, **kw))
 
 
 def test_breast_mri_scan_recovers_errors_up_to_10mm_10deg(mri_case):
@@ -114,14 +113,16 @@ def test_face_points_follow_the_probe_geometry():
     np.testing.assert_allclose(face[:, 1:], 0.0, atol=1e-12)
 
 
-def test_coupling_reads_the_top_of_the_confidence_map():
+def test_coupling_reads_a_band_below_the_face():
+    """Every line's confidence is ~1 right under the face; coupling is decided a few millimetres down."""
     probe = ProbeParams()
-    conf = np.zeros((2, probe.rows, probe.columns), np.float32)
-    conf[0, :5, 10:20] = 0.9                 # 5 rows = 1.55 mm of confident skin under lines 10-19
-    conf[1, 20:, :] = 1.0                    # confident only deep down: not touching
-    coupled = line_coupling(conf, probe.probe_T_image(), top_depth_m=0.0015, threshold=0.5)
+    depth = probe.row_z_m()[None, :, None]
+    conf = np.repeat(np.exp(-depth / 0.01), 2, axis=0) * np.ones((2, 1, probe.columns))   # uncoupled: falls fast
+    conf[0, :, 10:20] = np.exp(-depth[0] / 0.2)           # lines 10-19 of frame 0 keep confident: coupled
+    coupled = line_coupling(conf, probe.probe_T_image(), band_m=(0.005, 0.015), threshold=0.9)
     assert coupled[0].nonzero()[0].tolist() == list(range(10, 20))
     assert not coupled[1].any()
+    assert line_coupling(conf, probe.probe_T_image(), band_m=(0.0, 0.0005), threshold=0.9).all()
 
 
 def test_scan_without_confidence_is_refused(ellipsoid_case):

@@ -11,8 +11,7 @@ import numpy as np
 from pipeline import se3
 from pipeline.bench import median_seconds, note
 from registration import metrics
-from registration.contact_points import contact_points
-from registration.register import RegisterParams, register_scan, thin
+from registration.register import RegisterParams, register_scan, scan_contacts
 from registration.rigid import point_to_point_icp
 from registration.skin_target import SkinTarget
 from registration.synthetic_scan import default_case
@@ -41,8 +40,7 @@ def run(repeat: int | None = None, quick: bool = False) -> dict:
     note("timing rbus registration (contacts + robust point-to-plane ICP + observability)")
     seconds = median_seconds(lambda: register_scan(case.scan, target, assumed, params), repeat=repeat)
     result = register_scan(case.scan, target, assumed, params)
-    contacts = thin(contact_points(case.scan, params.top_depth_m, params.coupling_threshold, params.line_stride),
-                    params.voxel_m)
+    contacts = scan_contacts(case.scan, params)
     note("timing plain point-to-point ICP from the assumed pose")
     baseline_seconds = median_seconds(lambda: point_to_point_icp(contacts.points_m, target, assumed), repeat=repeat)
     baseline = point_to_point_icp(contacts.points_m, target, assumed)

@@ -23,8 +23,7 @@ from pipeline.progress import say
 from pipeline.store.plan import read_plan
 from pipeline.store.scan import read_scan
 from registration.montecarlo import montecarlo_figure, run_montecarlo
-from registration.register import RegisterParams, thin
-from registration.contact_points import contact_points
+from registration.register import RegisterParams, scan_contacts
 from registration.skin_target import SkinTarget
 from registration.synthetic_scan import default_case
 
@@ -74,8 +73,7 @@ def run(args: argparse.Namespace) -> int:
     if truth is None:
         raise InputError(f"{source}: no /ground_truth/base_T_phantom; the Monte Carlo needs simulation truth")
     target = SkinTarget(*surface, spacing_m=params.target_spacing_m, seed=config.seed)
-    contacts = thin(contact_points(scan, params.top_depth_m, params.coupling_threshold, params.line_stride,
-                                   params.correct_indentation), params.voxel_m)
+    contacts = scan_contacts(scan, params)
     result = run_montecarlo(contacts, target, truth, landmarks, rng, params.montecarlo_trials,
                             params.montecarlo_translation_m, params.montecarlo_rotation_deg, params)
     result["source"] = source
