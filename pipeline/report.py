@@ -22,9 +22,7 @@ import numpy as np  # noqa: E402
 
 from pipeline import summary  # noqa: E402
 from pipeline.params import to_dict  # noqa: E402
-from pipeline.store.plan import read_plan  # noqa: E402
-from pipeline.store.scan import read_scan  # noqa: E402
-from pipeline.store.volume import read_volume  # noqa: E402
+from pipeline.store.scan import Scan  # noqa: E402
 
 REPORT_FILE = "report.md"
 CONFIG_FILE = "config.json"
@@ -52,14 +50,15 @@ def write_report(out_dir: str | Path, config=None) -> Path:
         write_config_snapshot(out_dir, to_dict(config))
     figures_dir = out_dir / FIGURE_DIR
     figures_dir.mkdir(exist_ok=True)
-    figures = summary.run_summary(out_dir)
-    config_doc, config_source = _run_config(out_dir)
+    loaded = summary.load_run(out_dir)
+    figures = summary.summarize(loaded)
+    config_doc, config_source = _run_config(out_dir, loaded["scan"])
     lines = ["# rbus run report", "", f"Run folder: `{out_dir}`", ""]
     lines += _what_ran(out_dir, config_doc, config_source)
-    lines += _plan_section(out_dir, figures["plan"], figures_dir)
-    lines += _scan_section(out_dir, figures["scan"], figures_dir)
-    lines += _reconstruct_section(out_dir, figures["reconstruct"], figures_dir)
-    lines += _register_section(out_dir, figures["register"])
+    lines += _plan_section(loaded["plan"], figures["plan"], figures_dir)
+    lines += _scan_section(loaded["scan"], figures["scan"], figures_dir)
+    lines += _reconstruct_section(loaded["reconstruct"], figures["reconstruct"], figures_dir)
+    lines += _register_section(out_dir, loaded["register"], figures["register"])
     path = out_dir / REPORT_FILE
     tmp = path.with_name(path.name + ".partial")
     tmp.write_text("\n".join(lines) + "\n")
@@ -87,22 +86,16 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def _run_config(out_dir: Path) -> tuple[dict | None, str]:
+def _run_config(out_dir: Path, scan) -> tuple[dict | None, str]:
+    """The run's config and where it came from: config.json, else the scan's @config."""
     path = out_dir / CONFIG_FILE
     if path.is_file():
         try:
             return json.loads(path.read_text()), CONFIG_FILE
         except json.JSONDecodeError:
             pass
-    scan_path = out_dir / summary.SCAN_FILE
-    if scan_path.is_file():
-        try:
-            doc = summary.scan_config(read_scan(scan_path))
-            if doc:
-                return doc, f"{summary.SCAN_FILE} @config"
-        except ValueError:
-            pass
-    return None, ""
+    doc = summary.scan_config(scan) if isinstance(scan, Scan) else {}
+    return (doc, f"{summary.SCAN_FILE} @config") if doc else (None, "")
 
 
 def _manifests(out_dir: Path) -> list[dict]:
@@ -154,7 +147,7 @@ def _mm(v: float) -> str:
     return f"{1e3 * v:.1f}"
 
 
-def _plan_section(out_dir: Path, f: dict | None, figures_dir: Path) -> list[str]:
+def _plan_section(plan, f: dict | None, figures_dir: Path) -> list[str]:
     missing = _not_run("Plan", f, summary.PLAN_FILE)
     if missing:
         return missing
@@ -166,7 +159,7 @@ def _plan_section(out_dir: Path, f: dict | None, figures_dir: Path) -> list[str]
              f"{np.rad2deg(f['tilt_max_rad']):.1f} deg |",
              f"| height along the rays | {_mm(f['height_min_m'])} to {_mm(f['height_max_m'])} mm |",
              f"| rays that missed | {f['rays_missed']} |", ""]
-    figure = _plan_figure(read_plan(out_dir / summary.PLAN_FILE), figures_dir / "plan.png")
+    figure = _plan_figure(plan, figures_dir / "plan.png")
     return lines + [f"![plan: waypoints on the surface]({FIGURE_DIR}/{figure.name})", ""]
 
 
@@ -207,7 +200,7 @@ def _plane_across(ray: np.ndarray) -> np.ndarray:
     return np.stack([u, np.cross(ray, u)])
 
 
-def _scan_section(out_dir: Path, f: dict | None, figures_dir: Path) -> list[str]:
+def _scan_section(scan, f: dict | None, figures_dir: Path) -> list[str]:
     missing = _not_run("Scan", f, summary.SCAN_FILE)
     if missing:
         return missing
@@ -237,7 +230,6 @@ def _scan_section(out_dir: Path, f: dict | None, figures_dir: Path) -> list[str]
              f"| power limit active (beta > 1) | {get('beta_active_fraction', '{:.1f} %', 100)} of control "
              f"steps, beta max {get('beta_max')} |",
              f"| lowest tank level | {get('tank_min_j')} J (threshold {get('tank_threshold_j')} J) |", ""]
-    scan = read_scan(out_dir / summary.SCAN_FILE)
     config = summary.scan_config(scan)
     names = [_confidence_force_figure(scan, config, figures_dir / "scan_confidence_force.png")]
     if scan.control.get("time") is not None and len(scan.control["time"]):
@@ -304,7 +296,7 @@ def _energy_power_figure(scan, config: dict, path: Path) -> Path:
     return path
 
 
-def _reconstruct_section(out_dir: Path, f: dict | None, figures_dir: Path) -> list[str]:
+def _reconstruct_section(volume, f: dict | None, figures_dir: Path) -> list[str]:
     missing = _not_run("Reconstruction", f, summary.VOLUME_FILE)
     if missing:
         return missing
@@ -323,7 +315,7 @@ def _reconstruct_section(out_dir: Path, f: dict | None, figures_dir: Path) -> li
              f"| holes filled | {f['holes_filled_voxels']} voxels ({100 * f['holes_filled_of_unhit']:.1f} % of the "
              f"voxels not hit) |",
              f"| mean intensity of hit voxels | {f['mean_intensity_hit']:.1f} |", ""]
-    figure = _volume_figure(read_volume(out_dir / summary.VOLUME_FILE), figures_dir / "volume_slices.png")
+    figure = _volume_figure(volume, figures_dir / "volume_slices.png")
     return lines + [f"![volume mid-slices]({FIGURE_DIR}/{figure.name})", ""]
 
 
@@ -348,7 +340,7 @@ def _volume_figure(volume, path: Path) -> Path:
     return path
 
 
-def _register_section(out_dir: Path, f: dict | None) -> list[str]:
+def _register_section(out_dir: Path, doc, f: dict | None) -> list[str]:
     missing = _not_run("Registration", f, summary.REGISTRATION_FILE)
     if missing:
         return missing
@@ -378,7 +370,6 @@ def _register_section(out_dir: Path, f: dict | None) -> list[str]:
     if f.get("icp_inlier_rmse_m") is not None:
         lines += [f"ICP inlier RMSE {1e3 * f['icp_inlier_rmse_m']:.3f} mm; mean contact-point distance to the "
                   f"skin after registration {1e3 * f.get('surface_distance_after_mean_m', float('nan')):.3f} mm.", ""]
-    doc = summary.read_registration(out_dir / summary.REGISTRATION_FILE)
     pictures = [(name, file) for name, file in doc.get("figures", {}).items() if (out_dir / file).is_file()]
     lines += [f"![registration {name}]({file})" for name, file in pictures]
     details = Path(summary.REGISTRATION_FILE).with_suffix(".md")

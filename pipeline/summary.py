@@ -198,37 +198,58 @@ def read_registration(path: str | Path) -> dict:
     return doc
 
 
-def stage_figures(out_dir: str | Path, stage: str, tissue: TissueModel | None = None) -> dict | None:
-    """Key figures of one stage (a key of :data:`STAGE_FILES`) from its file in ``out_dir``: a dict,
-    None when the file is absent, ``{"error": reason}`` when it cannot be read. Coverage needs the
-    tissue model the scan simulated: ``tissue``, else the one the scan's ``@config`` names."""
+READERS = {"plan": read_plan, "scan": lambda path: read_scan(path, with_ground_truth=True),
+           "reconstruct": read_volume, "register": read_registration}
+
+
+def load_run(out_dir: str | Path, stages: tuple[str, ...] = tuple(STAGE_FILES)) -> dict:
+    """Each stage's output read once: stage -> Plan / Scan (with truth) / Volume / registration dict,
+    None when the file is absent, or the reason (str) it cannot be read."""
     out_dir = Path(out_dir)
-    path = out_dir / STAGE_FILES[stage]
-    if not path.is_file():
-        return None
-    try:
-        if stage == "plan":
-            return plan_figures(read_plan(path))
-        if stage == "scan":
-            return scan_figures(read_scan(path))
-        if stage == "reconstruct":
-            volume = read_volume(path)
-            return {**volume_figures(volume), **_coverage_or_reason(volume, out_dir / SCAN_FILE, tissue)}
-        return registration_figures(read_registration(path))
-    except (StoreError, OSError, KeyError) as exc:
-        return {"error": f"{type(exc).__name__}: {exc}"}
+    loaded = {}
+    for stage in stages:
+        path = out_dir / STAGE_FILES[stage]
+        try:
+            loaded[stage] = READERS[stage](path) if path.is_file() else None
+        except (StoreError, OSError) as exc:
+            loaded[stage] = f"{type(exc).__name__}: {exc}"
+    return loaded
+
+
+def summarize(loaded: dict, tissue: TissueModel | None = None) -> dict:
+    """Key figures of the stages :func:`load_run` read: stage -> dict, None (file absent) or
+    ``{"error": reason}``. Coverage needs the scan's true pose and the tissue model it simulated:
+    ``tissue``, else the one the scan's ``@config`` names."""
+    compute = {"plan": plan_figures, "scan": scan_figures, "register": registration_figures,
+               "reconstruct": lambda volume: {**volume_figures(volume),
+                                              **_coverage_or_reason(volume, loaded.get("scan"), tissue)}}
+    out = {}
+    for stage, item in loaded.items():
+        if item is None or isinstance(item, str):
+            out[stage] = None if item is None else {"error": item}
+            continue
+        try:
+            out[stage] = compute[stage](item)
+        except KeyError as exc:
+            out[stage] = {"error": f"{STAGE_FILES[stage]} lacks the field {exc}"}
+    return out
+
+
+def stage_figures(out_dir: str | Path, stage: str, tissue: TissueModel | None = None) -> dict | None:
+    """Key figures of one stage (a key of :data:`STAGE_FILES`) from the run folder (see :func:`summarize`)."""
+    needed = ("scan", "reconstruct") if stage == "reconstruct" else (stage,)
+    return summarize(load_run(out_dir, needed), tissue)[stage]
 
 
 def run_summary(out_dir: str | Path, tissue: TissueModel | None = None) -> dict:
-    """:func:`stage_figures` of every stage of the run in ``out_dir``: stage -> dict or None."""
-    return {stage: stage_figures(out_dir, stage, tissue) for stage in STAGE_FILES}
+    """Key figures of every stage of the run in ``out_dir``: stage -> dict or None."""
+    return summarize(load_run(out_dir), tissue)
 
 
-def _coverage_or_reason(volume: Volume, scan_path: Path, tissue: TissueModel | None) -> dict:
-    try:
-        scan = read_scan(scan_path, with_ground_truth=True)
-    except StoreError as exc:
-        return {"coverage_unavailable": f"the true phantom pose is unknown: {exc}"}
+def _coverage_or_reason(volume: Volume, scan: Scan | str | None, tissue: TissueModel | None) -> dict:
+    if not isinstance(scan, Scan):
+        return {"coverage_unavailable": "the true phantom pose is unknown: "
+                + (scan or f"no {SCAN_FILE} in the run folder")}
     truth = scan.ground_truth.get("base_T_phantom")
     if truth is None:
         return {"coverage_unavailable": "scan.h5 has no /ground_truth/base_T_phantom (not a simulation)"}
