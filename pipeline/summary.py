@@ -2,8 +2,9 @@
 
 One function per stage turns that stage's output into a flat dict of numbers (SI units inside, the
 keys say the unit: ``_m``, ``_s``, ``_n``, ``_j``, ``_w``, ``_rad``): the report prints them and the
-golden regression tests compare them. :func:`run_summary` reads a whole run folder; a stage whose file
-is absent is ``None``, a stage whose file cannot be read carries the reason under ``"error"``.
+golden regression tests compare them. :func:`load_run` reads each stage's file once and
+:func:`summarize` computes the figures (:func:`run_summary` does both); a stage whose file is absent
+is ``None``, a stage whose file cannot be read carries the reason under ``"error"``.
 
 Coverage (:func:`tissue_coverage`) is the fraction of the breast tissue volume that the reconstruction
 covers: the tissue model's voxels of breast tissue (every label but air, gel, muscle and bone, below
