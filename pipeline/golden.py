@@ -1,8 +1,8 @@
 """Stage-wise regression: each stage on a small fixed input, its key figures against golden values.
 
 The fixed input is ``data/configs/golden.toml`` (the paper phantom, a short line, a scan of a few
-seconds of simulated time, a coarse volume). The stages run in order into one folder, each on the
-previous one's output, and :mod:`pipeline.summary` gives each stage's key figures (not bytes). Golden
+seconds of simulated time, a coarse volume). The stages run as ``rbus run`` runs them, in order into
+one folder, each on the previous one's output, and :mod:`pipeline.summary` gives each stage's key figures (not bytes). Golden
 values live in ``data/golden/<stage>.json``, each with its tolerance (``abs`` or ``rel``, or ``exact``
 for counts and names) and a one-line reason for it::
 
@@ -115,11 +115,15 @@ class Row:
 
 
 def stage_runners() -> dict[str, Callable[[RunConfig, Path], None]]:
-    """The stages in order, each run on the previous one's output in one folder."""
-    from pipeline.stages import plan, reconstruct, register, scan
+    """The golden stages as ``rbus run`` runs them (:func:`pipeline.run.main_job`), in order, each on
+    the previous one's output in one folder."""
+    from pipeline.run import main_job
 
-    return {"plan": plan.run, "scan": lambda c, d: scan.run(c, d, force=True), "reconstruct": reconstruct.run,
-            "register": register.run}
+    runners = {stage.name: stage.run for stage in main_job() if stage.name in STAGES}
+    missing = [s for s in STAGES if s not in runners]
+    if missing:
+        raise RuntimeError(f"golden: `rbus run` has no stage {', '.join(missing)}")
+    return runners
 
 
 def compute(out_dir: str | Path, stages: tuple[str, ...] = STAGES, config: RunConfig | None = None) -> dict:
