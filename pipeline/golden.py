@@ -3,8 +3,8 @@
 The fixed input is ``data/configs/golden.toml`` (the paper phantom, a short line, a scan of a few
 seconds of simulated time, a coarse volume). The stages run as ``rbus run`` runs them, in order into
 one folder, each on the previous one's output, and :mod:`pipeline.summary` gives each stage's key
-figures (not bytes). Golden values live in ``data/golden/<stage>.json``, each with its tolerance (``abs`` or ``rel``, or ``exact``
-for counts and names) and a one-line reason for it::
+figures (not bytes). Golden values live in ``data/golden/<stage>.json``, each with its tolerance
+(``abs`` or ``rel``, or ``exact`` for counts and names) and a one-line reason for it::
 
     {"schema": "rbus.golden/1", "stage": "plan", "config": "data/configs/golden.toml",
      "figures": {"waypoints": {"value": 13, "tolerance": {"exact": true}, "reason": "..."}, ...}}
