@@ -79,7 +79,7 @@ class ConfidenceMapper:
     """
 
     def __init__(self, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05,
-                 tol: float = 2e-6, max_iterations: int = 500):
+                 tol: float = 1e-6, max_iterations: int = 500):
         for name, value in (("alpha", alpha), ("beta", beta), ("gamma", gamma), ("tol", tol)):
             if not np.isfinite(value) or value < 0 or (name == "tol" and value == 0):
                 raise ConfidenceInputError(f"{name} = {value} must be a finite number >= 0 (tol > 0)")
