@@ -24,7 +24,7 @@ import numpy as np
 
 from pipeline import se3
 from pipeline.config import RunConfig
-from pipeline.params import build
+from pipeline.params import ConfigError, build
 from pipeline.progress import say
 from pipeline.recording import stage_recording
 from pipeline.store.plan import read_plan
@@ -44,14 +44,18 @@ def assumed_from_scan(attrs: dict) -> np.ndarray | None:
 
 
 def landmarks_from_scan(attrs: dict) -> tuple[dict[str, np.ndarray] | None, str]:
-    """Landmarks of the tissue model the scan was simulated on (its ``@config``), and where they came
-    from or why there are none."""
+    """Landmarks of the tissue model the scan was simulated on (the ``[tissue]`` section and seed of its
+    ``@config``), and where they came from or why there are none."""
     if "config" not in attrs:
         return None, "the scan names no simulation config; pass --landmarks (JSON mm or tissue .h5)"
-    from acquisition.tissue_models import load_tissue_model
-    scan_config = build(RunConfig, json.loads(attrs["config"]), "scan @config")
-    landmarks = load_tissue_model(scan_config).landmarks_m
-    return (landmarks or None), f"tissue model of the scan's @config ({scan_config.tissue.kind})"
+    from acquisition.tissue_models import TissueParams, load_tissue_model
+    table = json.loads(attrs["config"])
+    try:
+        tissue = build(TissueParams, table.get("tissue"), "scan @config", "tissue")
+    except ConfigError as exc:
+        return None, f"the scan's @config [tissue] is not readable by this rbus ({exc}); pass --landmarks"
+    landmarks = load_tissue_model(tissue, seed=int(table.get("seed", 0))).landmarks_m
+    return (landmarks or None), f"tissue model of the scan's @config ({tissue.kind})"
 
 
 def run(config: RunConfig, out_dir: str | Path, *, scan_file: str | Path | None = None,
