@@ -175,7 +175,7 @@ class _Grid:
         self.diffs[1:] += -beta * gamma / (m2 + EPS)
         np.exp(self.diffs, out=self.diffs)
         self.diffs += CONDUCTANCE_FLOOR
-        _assemble_fine(self.diffs, self.fields, self.vectors, self.offsets, self.rhs)
+        _assemble_fine(self.diffs, self.fields, self.rhs)
         _setup(self.fields, self.offsets, self.widths, self.height)
 
 
@@ -219,7 +219,7 @@ def _level(arr, offsets, widths, height, level):
 
 
 @numba.njit(**_NJIT)
-def _assemble_fine(cond, fields, vectors, offsets, rhs):
+def _assemble_fine(cond, fields, rhs):
     """Level-0 operator from the edge conductances cond (4, H, W+2) of the full grid.
 
     The unknowns are rows 1..H-2; their edges to the seed rows go into the diagonal (degree) and, for
