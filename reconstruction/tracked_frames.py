@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from pipeline import se3
@@ -58,17 +57,7 @@ def load_tracked_frames(path: str | Path, plus_config: PlusConfig | None = None)
                      f"(.igs.mha, .mha, .seq.nrrd)")
 
 
-def _refuse_truncated(path: Path) -> None:
-    # A plain open names a truncated file at once; read_scan's SWMR open keeps retrying its metadata reads.
-    try:
-        h5py.File(path, "r").close()
-    except OSError as exc:
-        if "truncated file" in str(exc):
-            raise InputError(f"{path} is truncated ({exc}); rerun the stage that wrote it") from exc
-
-
 def _from_scan(path: Path) -> TrackedFrames:
-    _refuse_truncated(path)
     scan = read_scan(path)
     frames = scan.frames
     n = scan.n_frames  # read_scan has checked that every frame field has n rows

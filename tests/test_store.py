@@ -105,3 +105,13 @@ def test_scan_field_errors_name_the_field(tmp_path):
     _writer(empty).close()
     with pytest.raises(store.StoreError, match="holds no frames"):
         read_scan(empty)
+
+
+def test_truncated_scan_is_refused_at_once(tmp_path):
+    path = tmp_path / "scan.h5"
+    with _writer(path) as w:
+        for i in range(3):
+            w.append_frame(_frame(i))
+    path.write_bytes(path.read_bytes()[:2048])
+    with pytest.raises(store.StoreError, match="truncated"):
+        read_scan(path)

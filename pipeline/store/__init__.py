@@ -78,11 +78,15 @@ def open_h5(path: str | Path, kind: str, version: int, mode: str = "r", swmr: bo
 
 
 def _open_swmr(path: Path) -> h5py.File:
-    """A SWMR read (files appended by a SWMR writer, finished or killed), else a plain read."""
+    """A plain read when the file allows one; a SWMR read for a file whose SWMR writer is still open or was
+    killed (its superblock says "open for write"). A truncated file is refused at once: a SWMR reader
+    would keep retrying its metadata reads, waiting for a writer that will never come."""
     try:
-        return h5py.File(path, "r", libver="latest", swmr=True)
-    except OSError:
         return h5py.File(path, "r")
+    except OSError as exc:
+        if "truncated" in str(exc):
+            raise
+    return h5py.File(path, "r", libver="latest", swmr=True)
 
 
 def dataset(f: h5py.File, name: str, shape_tail: tuple | None = None) -> np.ndarray:
