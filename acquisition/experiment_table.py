@@ -78,9 +78,16 @@ def table_markdown(table: dict) -> str:
 
 
 def banded(summaries: list[dict], field: str, s_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean, min and max over repetitions of ``field`` resampled onto ``s_grid`` (each (G,))."""
-    curves = np.stack([np.interp(s_grid, r["s_m"], r[field]) for r in summaries])
-    return curves.mean(axis=0), curves.min(axis=0), curves.max(axis=0)
+    """Mean, min and max over repetitions of ``field`` resampled onto ``s_grid`` (each (G,)); a scan
+    that stopped early counts only up to where it got (NaN where no scan got)."""
+    curves = np.stack([np.interp(s_grid, r["s_m"], r[field], left=np.nan, right=np.nan) if len(r["s_m"])
+                       else np.full(len(s_grid), np.nan) for r in summaries])
+    reached = np.isfinite(curves).any(axis=0)
+    out = np.full((3, len(s_grid)), np.nan)
+    with np.errstate(invalid="ignore"):
+        out[:, reached] = (np.nanmean(curves[:, reached], axis=0), np.nanmin(curves[:, reached], axis=0),
+                           np.nanmax(curves[:, reached], axis=0))
+    return out[0], out[1], out[2]
 
 
 def write_table(table: dict, out_dir: str | Path) -> tuple[Path, Path]:
@@ -104,7 +111,7 @@ def plot_figures(summaries: list[dict], out_dir: str | Path, points: int = 300) 
     written = []
     for k in sorted({s["path"] for s in summaries}):
         runs = [s for s in summaries if s["path"] == k]
-        s_max = min(float(r["s_m"].max()) for r in runs)
+        s_max = max(float(r["s_m"].max()) for r in runs if len(r["s_m"]))
         grid = np.linspace(0.0, s_max, points)
         fig, axes = plt.subplots(3, 1, figsize=(7, 7.5), sharex=True)
         for mode, colour, label in (("without", "tab:red", "without servo"), ("with", "tab:blue", "with servo (PD)"),

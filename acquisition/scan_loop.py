@@ -31,7 +31,7 @@ from acquisition.probe import ProbeParams
 from acquisition.servo import ServoParams, VisualServo, planar_parameters
 from acquisition.servo_features import FEATURE_NAMES, servo_features, top_section_rows
 from acquisition.surface_feedforward import SurfaceFeedforward
-from acquisition.trajectory import SERVO_ACTIVE, ExitTrajectory, Phase, ScanTrajectory
+from acquisition.trajectory import SERVO_ACTIVE, ExitTrajectory, MultiPassTrajectory, Phase, ScanTrajectory
 from pipeline import se3
 from pipeline.params import param
 
@@ -107,7 +107,7 @@ class ClosedLoopScan:
     feedforward : planned-surface feed-forward (the ``pd_ff`` controller), or None.
     """
 
-    def __init__(self, session, image_source: ImageSource, trajectory: ScanTrajectory,
+    def __init__(self, session, image_source: ImageSource, trajectory: ScanTrajectory | MultiPassTrajectory,
                  servo_params: ServoParams, scan_params: ScanParams, probe: ProbeParams,
                  base_T_phantom: np.ndarray, faults: FaultSchedule, rng: np.random.Generator,
                  feedforward: SurfaceFeedforward | None = None):
@@ -152,6 +152,8 @@ class ClosedLoopScan:
             if not np.array_equal(shifted, phantom_now):
                 phantom_now = shifted
                 session.move_tissue(phantom_now)
+            if k > 0 and phase < phases[k - 1] and phase == Phase.APPROACH:
+                self.servo.reset()  # a new pass of a multi-pass scan starts from its own reference
             measurement = fri.read()
             base_T_ref = refs[k]
             ref_T_adj = self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4)
@@ -225,7 +227,9 @@ class ClosedLoopScan:
         if self.servo_params.enabled and phase in SERVO_ACTIVE and src.valid:
             dt = t - self._last_frame_t if self._last_frame_t is not None else 1.0 / p.image_rate_hz
             ff = self.feedforward.rate(s_m, phase == Phase.SCAN) if self.feedforward is not None else (0.0, 0.0)
-            step = self.servo.step(f, dt, ff)
+            # how far the measured probe (forward kinematics, no tracking noise) trails the command
+            _, lag_z, lag_theta = planar_parameters(se3.inv(session.forward_kinematics(q)) @ base_T_vs)
+            step = self.servo.step(f, dt, ff, tracking_lag=(lag_z, lag_theta))
             dz, dtheta, limited = step.dz_m, step.dtheta_rad, step.limited
         self._last_frame_t = t
         adj_x, adj_z, adj_theta = planar_parameters(self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4))

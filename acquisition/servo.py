@@ -17,10 +17,14 @@ Controllers (``ServoParams.controller``), both on the rates of the two adjustmen
 - ``pd``: the paper's PD with third-order error scaling, per error e:
   ``rate = kp · (e + k3 · e^3) + kd · de/dt``; the increment is ``rate · dt``. Because increments
   accumulate, this acts on the pose like a PI controller on the error (the kp term integrates).
-- ``pd_ff``: the same PD plus a feed-forward rate from the planned surface: how fast the surface ahead
-  of the reference moves along the probe axis and tilts in-plane as the reference advances (given by the
-  trajectory, :mod:`acquisition.trajectory`), so the PD only corrects what the model got wrong, and the
-  D gain is scheduled down when the confidence shows no contact (the barycentre is then noise).
+- ``pd_ff``: the same PD plus a feed-forward rate from the planned surface: how fast the surface under
+  the reference moves along the probe axis and tilts in-plane as the reference advances
+  (:mod:`acquisition.surface_feedforward`), so the PD only corrects what the model got wrong; and the
+  angle gains scheduled on confidence, down to zero when the map shows no contact (the barycentre is
+  then noise).
+
+Both drop an increment that would widen the gap between the commanded and the measured probe pose
+beyond ``windup_limit_m`` / ``windup_limit_rad`` (anti-windup, see :meth:`VisualServo.step`).
 """
 
 from __future__ import annotations
@@ -52,6 +56,10 @@ class ServoParams:
     derivative_filter_s: float = param(0.1, lo=0.0, hi=2.0, doc="time constant of the error-rate low-pass, s")
     max_rate_z_m_s: float = param(0.02, lo=1e-4, hi=0.2, doc="largest z adjustment rate, m/s")
     max_rate_theta_rad_s: float = param(0.5, lo=1e-3, hi=5.0, doc="largest rotation adjustment rate, rad/s")
+    windup_limit_m: float = param(0.004, lo=1e-4, hi=0.1,
+                                  doc="anti-windup: no further z increments while the probe trails by more, m")
+    windup_limit_rad: float = param(0.05, lo=1e-3, hi=1.0,
+                                    doc="anti-windup: no further rotation while the probe trails by more, rad")
     max_translation_m: float = param(0.025, lo=0.0, hi=0.1, doc="largest deviation from the reference, m")
     max_rotation_rad: float = param(0.35, lo=0.0, hi=1.5, doc="largest rotation away from the reference, rad")
     no_contact_confidence: float = param(0.5, lo=0.0, hi=1.0,
@@ -133,12 +141,16 @@ class VisualServo:
         self._previous: np.ndarray | None = None
         self._rate = np.zeros(2)
 
-    def step(self, features: ServoFeatures, dt_s: float, feedforward_rate: tuple[float, float] = (0.0, 0.0)
-             ) -> ServoStep:
+    def step(self, features: ServoFeatures, dt_s: float, feedforward_rate: tuple[float, float] = (0.0, 0.0),
+             tracking_lag: tuple[float, float] = (0.0, 0.0)) -> ServoStep:
         """Update from one frame's features, ``dt_s`` after the previous frame.
 
         ``feedforward_rate`` is (dz/dt m/s, dtheta/dt rad/s) of the planned surface under the reference;
-        only the ``pd_ff`` controller uses it.
+        only the ``pd_ff`` controller uses it. ``tracking_lag`` is how far the measured probe trails the
+        last commanded pose along its z axis (m) and about its y axis (rad), commanded minus measured:
+        while it exceeds ``windup_limit_m`` / ``windup_limit_rad``, increments that would widen it are
+        dropped (anti-windup: the robot, held back by contact or the SAIP energy limit, is not following,
+        and pushing the reference further would only store a larger press for later).
         """
         p = self.params
         errors = np.array([features.e_c, features.e_theta_rad])
@@ -164,6 +176,11 @@ class VisualServo:
         rate_z = float(np.clip(rate_z, -p.max_rate_z_m_s, p.max_rate_z_m_s))
         rate_theta = float(np.clip(rate_theta, -p.max_rate_theta_rad_s, p.max_rate_theta_rad_s))
         dz, dtheta = rate_z * dt_s, rate_theta * dt_s
+        lag_z, lag_theta = tracking_lag
+        if abs(lag_z) > p.windup_limit_m and dz * lag_z > 0:
+            dz = 0.0
+        if abs(lag_theta) > p.windup_limit_rad and dtheta * lag_theta > 0:
+            dtheta = 0.0
         pivot = self.half_width_m if e_theta >= 0 else -self.half_width_m
         candidate = self.ref_T_adj @ adjustment(dz, dtheta, pivot)
         self.ref_T_adj, limited = limit_deviation(candidate, p.max_translation_m, p.max_rotation_rad)

@@ -10,8 +10,8 @@ pose). Scans run in parallel over local processes (:mod:`pipeline.sweep`).
 
 Outputs in DIR: ``table.json`` / ``table.md`` (:mod:`acquisition.experiment_table`; "with" is the
 paper's PD, "with_pd_ff" the better controller), ``path<k>.png`` (Figs. 4 and 6), the curves in the
-recording (``plots/experiment/...`` on the ``distance_mm`` timeline) and ``runs.json`` (per-scan stop
-reasons and frame counts).
+recording (``plots/experiment/...`` on the ``distance_mm`` timeline), ``pd_vs_pd_ff/path<k>.png`` (the
+two servos side by side) and ``runs.json`` (per-scan stop reasons and frame counts).
 """
 
 from __future__ import annotations
@@ -146,13 +146,15 @@ def log_curves(rec: rr.RecordingStream, summaries: list[dict]) -> None:
     """Mean and min-max band over repetitions against distance (mm) for each path and setting."""
     for k in sorted({s["path"] for s in summaries}):
         runs = [s for s in summaries if s["path"] == k]
-        grid_mm = np.arange(0, int(min(r["s_m"].max() for r in runs) * 1e3) + 1)
+        grid_mm = np.arange(0, int(max(r["s_m"].max() for r in runs if len(r["s_m"])) * 1e3) + 1)
         for mode in MODES:
             group = [r for r in runs if r["mode"] == mode]
             if not group:
                 continue
             curves = {f: banded(group, f, grid_mm * 1e-3) for f in ("c_mean", "adj_z_m", "adj_theta_rad")}
             for i, mm in enumerate(grid_mm):
+                if not np.isfinite(curves["c_mean"][0][i]):
+                    continue
                 rec.set_time("distance_mm", sequence=int(mm))
                 for field, scale, name in (("c_mean", 1.0, "confidence"), ("adj_z_m", 1e3, "z_mm"),
                                            ("adj_theta_rad", 180 / np.pi, "theta_deg")):

@@ -106,3 +106,13 @@ def test_servo_finds_contact_and_aligns_with_a_tilted_skin(controller):
     assert np.mean(last[:, 0] > 0.8) > 0.8 and last[:, 0].mean() > params.c_set - 0.05
     # the skin is deeper on +x, so the +x end must turn into tissue: theta = -tilt
     assert last[:, 1].mean() == pytest.approx(-tilt, abs=0.02)
+
+
+def test_anti_windup_holds_increments_that_widen_the_tracking_gap():
+    params = ServoParams()
+    black = np.zeros((PROBE.rows, PROBE.columns))
+    f = servo_features(black, PROBE, 10, params.c_set)          # no contact: the servo pushes in (+z)
+    servo = VisualServo(params, PROBE)
+    assert servo.step(f, 1 / 24, tracking_lag=(params.windup_limit_m * 2, 0.0)).dz_m == 0.0
+    assert servo.step(f, 1 / 24, tracking_lag=(params.windup_limit_m / 2, 0.0)).dz_m > 0.0
+    assert servo.step(f, 1 / 24, tracking_lag=(-params.windup_limit_m * 2, 0.0)).dz_m > 0.0  # closes the gap
