@@ -75,7 +75,17 @@ FRAME_SCALARS = ("phase", "s_m", "image_valid", "tracking_valid", "c_mean", "e_c
 
 
 def frame_fields(probe: ProbeParams) -> dict:
-    """The per-frame fields of scan.h5 beyond image / base_T_probe / time: name -> (shape, dtype)."""
+    """The per-frame fields of scan.h5 beyond image / base_T_probe (tracked) / time: name -> (shape, dtype).
+
+    confidence (H, W) in [0, 1]; base_T_ref the reference pose, base_T_vs the servo-adjusted pose
+    commanded (4, 4); contact_wrench the flange F/T sensor (f N, m N m) in flange axes; indentation_m per
+    scan line (C,), m (< 0 a gap to the skin, -1 no skin within reach); coupled (C,) bool; phase
+    (:class:`acquisition.trajectory.Phase`); s_m the reference's arc length; image_valid /
+    tracking_valid (0/1); the features c_mean, e_c, e_theta_rad, mu_x_m, mu_z_m; the servo's increments
+    dz_m, dtheta_rad and accumulated adjustment adj_x_m, adj_z_m, adj_theta_rad (ref_T_adj in the probe's
+    x-z plane); servo_limited (at its deviation bound); contact_force_n (magnitude, N); contact_fraction
+    (share of lines coupled). Simulation truth: ground_truth/base_T_probe, ground_truth/base_T_phantom_now.
+    """
     shape = (probe.rows, probe.columns)
     fields = {"confidence": (shape, np.float32), "base_T_ref": ((4, 4), np.float64),
               "base_T_vs": ((4, 4), np.float64), "contact_wrench": ((6,), np.float64),
