@@ -10,8 +10,8 @@
    field is +1, outside -1), so the skin is placed with sub-voxel accuracy and no inner structure makes
    a surface. The volume is padded with air, so the surface is closed at the crop plane and at the
    field of view's border.
-4. Map the vertices through the volume's affine, decimate (open3d quadric decimation) to at most
-   ``max_faces`` and repair into a watertight outward mesh in metres (:mod:`acquisition.mesh_repair`).
+4. Map the vertices through the volume's affine, smooth away the marching-cubes staircase (Taubin),
+   decimate (open3d quadric decimation) to at most ``max_faces`` and repair into a watertight outward mesh in metres (:mod:`acquisition.mesh_repair`).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import trimesh
 import open3d as o3d
 from scipy import ndimage
 from skimage.filters import threshold_otsu
@@ -39,6 +40,10 @@ class SkinSurfaceParams:
     crop_z_m: float | None = param(None, lo=-10.0, hi=10.0,
                                    doc="keep only the body below this z of the volume's frame (m), capped there")
     max_faces: int = param(100_000, lo=1_000, hi=5_000_000, doc="decimate the mesh to at most this many triangles")
+    taubin_iterations: int = param(6, lo=0, hi=200,
+                                   doc="Taubin smoothing passes removing the marching-cubes staircase (whose "
+                                       "triangle normals scatter by ~25 deg; 6 passes: 90 % within ~3 deg), so planned probe "
+                                       "orientations are smooth; it keeps the volume and moves the surface ~0.1 mm")
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,6 +157,10 @@ def extract_skin_surface(image: np.ndarray, affine_mm: np.ndarray,
     vertices_mm = vertices_ijk @ affine_mm[:3, :3].T + affine_mm[:3, 3]
     if np.linalg.det(affine_mm[:3, :3]) < 0:  # a mirroring affine turns the winding inside out
         faces = faces[:, ::-1]
+    if params.taubin_iterations:
+        mesh = trimesh.Trimesh(vertices_mm, faces, process=False)
+        trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=-0.53, iterations=params.taubin_iterations)
+        vertices_mm = np.asarray(mesh.vertices)
     repairs: tuple[str, ...] = ()
     if len(faces) > params.max_faces:
         before = len(faces)

@@ -102,3 +102,16 @@ def test_a_volume_without_tissue_is_refused():
         extract_skin_surface(image, np.eye(4))
     with pytest.raises(MeshError, match="NaN"):
         extract_skin_surface(np.full((20, 20, 20), np.nan, np.float32), np.eye(4))
+
+
+def test_smoothing_removes_the_staircase_so_normals_are_smooth():
+    mri = mri_at(0.002)
+    image = mri.image.transpose(2, 1, 0)
+
+    def roughness_deg(iterations):
+        skin = extract_skin_surface(image, mri.affine_mm, SkinSurfaceParams(crop_z_m=-0.002, taubin_iterations=iterations))
+        mesh = trimesh.Trimesh(skin.vertices_m, skin.faces, process=False)
+        return np.percentile(np.degrees(mesh.face_adjacency_angles), 90)
+
+    raw, smoothed = roughness_deg(0), roughness_deg(6)
+    assert raw > 15.0 and smoothed < raw / 3
