@@ -10,6 +10,9 @@ Phases, in order (:class:`Phase`)::
     RETRACT   lifted pose -> start pose
     DONE      hold the start pose
 
+A plan of several passes (raster lines) is a :class:`MultiPassTrajectory`: one :class:`ScanTrajectory`
+per pass, each approaching from where the previous one lifted off, and only the last one retracting.
+
 Point-to-point phases follow a quintic (minimum-jerk) time profile; poses between two poses are
 interpolated linearly in position and by slerp in rotation (:func:`pipeline.se3.interpolate`), so the
 reference is continuous with zero velocity at phase boundaries (except SCAN, which moves at constant
@@ -88,9 +91,13 @@ class ScanTrajectory:
     s_m : (N,) increasing arc length of the waypoints, m.
     base_T_start : the probe pose the robot starts (and ends) at.
     params : phase timing and scan speed.
+    base_T_end : where RETRACT goes (default ``base_T_start``).
+    retract : False ends the trajectory lifted off (RETRACT takes no time, DONE holds the lifted pose):
+        a pass that another pass follows.
     """
 
-    def __init__(self, waypoints: np.ndarray, s_m: np.ndarray, base_T_start: np.ndarray, params: TrajectoryParams):
+    def __init__(self, waypoints: np.ndarray, s_m: np.ndarray, base_T_start: np.ndarray, params: TrajectoryParams,
+                 base_T_end: np.ndarray | None = None, retract: bool = True):
         waypoints = se3.check_rigid(waypoints, "plan waypoints")
         s_m = np.asarray(s_m, float)
         if waypoints.ndim != 3 or len(waypoints) < 2 or s_m.shape != (len(waypoints),):
@@ -113,8 +120,12 @@ class ScanTrajectory:
             Phase.SETTLE: params.settle_s,
             Phase.SCAN: self.length_m / params.scan_speed_m_s,
             Phase.LIFT: params.lift_height_m / params.lift_speed_m_s,
-            Phase.RETRACT: params.retract_duration_s,
+            Phase.RETRACT: params.retract_duration_s if retract else 0.0,
         }
+        if not retract:
+            self.base_T_end = self.lifted
+        else:
+            self.base_T_end = self.base_T_start if base_T_end is None else se3.check_rigid(base_T_end, "end pose")
         self.durations = durations
         self.starts = {}
         t = 0.0
@@ -146,16 +157,80 @@ class ScanTrajectory:
         """
         t = np.asarray(times_s, float)
         phases = np.array([self.phase_at(x) for x in t], dtype=np.int64)
-        poses = np.tile(self.base_T_start, (len(t), 1, 1))
+        poses = np.tile(self.base_T_end, (len(t), 1, 1))
         s = np.where(phases >= Phase.SCAN, self.length_m, 0.0)
         segments = {Phase.APPROACH: (self.base_T_start, self.hover), Phase.DESCEND: (self.hover, self.waypoints[0]),
                     Phase.SETTLE: (self.waypoints[0], self.waypoints[0]),
-                    Phase.LIFT: (self.waypoints[-1], self.lifted), Phase.RETRACT: (self.lifted, self.base_T_start)}
+                    Phase.LIFT: (self.waypoints[-1], self.lifted), Phase.RETRACT: (self.lifted, self.base_T_end)}
         _blend_segments(t, phases, poses, segments, self.starts, self.durations)
         sel = phases == Phase.SCAN
         if sel.any():
             s[sel] = np.minimum(self.length_m, (t[sel] - self.starts[Phase.SCAN]) * self.params.scan_speed_m_s)
             poses[sel] = self.path_pose(s[sel])
+        return phases, poses, s
+
+
+class MultiPassTrajectory:
+    """Reference poses of a scan of several passes (a raster), with the interface of :class:`ScanTrajectory`.
+
+    Pass k runs APPROACH (from pass k-1's lifted pose, or the start pose) ... LIFT; the last pass then
+    RETRACTs to the start pose. Arc length ``s`` counts along the passes only, as in the plan. The phase
+    falls back to APPROACH where a new pass begins (the servo starts afresh there).
+
+    Parameters
+    ----------
+    waypoints : (N, 4, 4) planned base_T_probe; s_m : (N,) arc length, increasing within each pass.
+    segment : (N,) pass index of each waypoint (non-decreasing; each pass at least 2 waypoints).
+    base_T_start, params : as for :class:`ScanTrajectory`.
+    """
+
+    def __init__(self, waypoints: np.ndarray, s_m: np.ndarray, segment: np.ndarray, base_T_start: np.ndarray,
+                 params: TrajectoryParams):
+        segment = np.asarray(segment)
+        if segment.shape != (len(waypoints),) or np.any(np.diff(segment) < 0):
+            raise TrajectoryError(f"pass indices must be one per waypoint and non-decreasing; got {segment.shape} "
+                                  f"for {len(waypoints)} waypoints; replan the path")
+        s_m = np.asarray(s_m, float)
+        bounds = np.flatnonzero(np.diff(segment)) + 1
+        pieces = np.split(np.arange(len(waypoints)), bounds)
+        self.passes: list[ScanTrajectory] = []
+        start = base_T_start
+        for k, idx in enumerate(pieces):
+            if len(idx) < 2:
+                raise TrajectoryError(f"pass {int(segment[idx[0]])} has a single waypoint ({int(idx[0])}); a pass needs "
+                                      f"at least 2: replan with a longer pass or drop it")
+            last = k == len(pieces) - 1
+            trajectory = ScanTrajectory(waypoints[idx], s_m[idx], start, params, base_T_end=base_T_start, retract=last)
+            self.passes.append(trajectory)
+            start = trajectory.lifted
+        self.s_offsets_m = np.array([s_m[idx[0]] - s_m[0] for idx in pieces])
+        self.t_offsets_s = np.cumsum([0.0] + [t.duration_s for t in self.passes[:-1]])
+        self.params = params
+        self.base_T_start = self.passes[0].base_T_start
+        self.starts = self.passes[0].starts
+        self.duration_s = float(self.t_offsets_s[-1] + self.passes[-1].duration_s)
+        self.length_m = float(self.s_offsets_m[-1] + self.passes[-1].length_m)
+
+    def path_pose(self, s_m: float | np.ndarray) -> np.ndarray:
+        """Planned pose(s) at arc length(s) ``s_m`` along the passes, shape (M, 4, 4)."""
+        s = np.atleast_1d(np.asarray(s_m, float))
+        k = np.clip(np.searchsorted(self.s_offsets_m, s, side="right") - 1, 0, len(self.passes) - 1)
+        out = np.empty((len(s), 4, 4))
+        for j in np.unique(k):
+            out[k == j] = self.passes[j].path_pose(s[k == j] - self.s_offsets_m[j])
+        return out
+
+    def sample(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Phases (M,), base_T_ref (M, 4, 4) and arc length s (M,) at ``times_s``."""
+        t = np.asarray(times_s, float)
+        k = np.clip(np.searchsorted(self.t_offsets_s, t, side="right") - 1, 0, len(self.passes) - 1)
+        phases = np.empty(len(t), np.int64)
+        poses = np.empty((len(t), 4, 4))
+        s = np.empty(len(t))
+        for j in np.unique(k):
+            sel = k == j
+            phases[sel], poses[sel], s[sel] = self.passes[j].sample(t[sel] - self.t_offsets_s[j])
+            s[sel] += self.s_offsets_m[j]
         return phases, poses, s
 
 

@@ -83,3 +83,56 @@ def test_exit_lifts_along_the_current_axis_then_retracts():
     assert refs[0] == pytest.approx(poses[2])
     assert refs[1][:3, 3] == pytest.approx(poses[2][:3, 3] - 0.02 * poses[2][:3, 2])
     assert refs[3] == pytest.approx(start)
+
+
+def _two_passes():
+    """Two 20 mm passes 10 mm apart, run in opposite directions (a boustrophedon raster), probe up."""
+    first = [se3.make(translation=(x, 0.0, 0.8)) for x in np.linspace(0.0, 0.02, 11)]
+    flip = se3.rotation_about([0, 0, 1], np.pi)
+    second = [se3.make(flip, (x, 0.01, 0.8)) for x in np.linspace(0.02, 0.0, 11)]
+    waypoints = np.stack(first + second)
+    s = np.concatenate([np.linspace(0.0, 0.02, 11), np.linspace(0.02, 0.04, 11)])
+    segment = np.repeat([0, 1], 11)
+    return waypoints, s, segment
+
+
+def test_multi_pass_lifts_between_passes_and_retracts_once():
+    from acquisition.trajectory import MultiPassTrajectory
+
+    waypoints, s, segment = _two_passes()
+    params = TrajectoryParams()
+    start = se3.make(translation=(0.0, 0.0, 0.7))
+    traj = MultiPassTrajectory(waypoints, s, segment, start, params)
+    assert traj.length_m == pytest.approx(0.04)
+    single = ScanTrajectory(waypoints[:11], s[:11], start, params)
+    assert traj.duration_s == pytest.approx(2 * single.duration_s - 2 * params.retract_duration_s
+                                            + params.retract_duration_s)
+    t = np.arange(0.0, traj.duration_s + 0.5, 0.005)
+    phases, poses, s_ref = traj.sample(t)
+    scanning = phases == Phase.SCAN
+    # both passes are scanned in contact, with s counting along the passes only
+    assert s_ref[scanning].min() == pytest.approx(0.0) and s_ref[scanning].max() == pytest.approx(0.04, abs=1e-4)
+    assert np.all(np.diff(s_ref) >= -1e-12)
+    # between the passes the probe is lifted: never at the surface height while in APPROACH after pass 1
+    second_start = traj.t_offsets_s[1]
+    transit = (t >= second_start) & (phases == Phase.APPROACH)
+    assert transit.any() and np.all(poses[transit, 2, 3] < 0.8 - 0.9 * params.lift_height_m)
+    # the phase falls back to APPROACH exactly once (where pass 2 begins), and only the last pass retracts
+    assert int(np.sum(np.diff(phases) < 0)) == 1
+    assert np.sum(np.diff((phases == Phase.RETRACT).astype(int)) == 1) == 1
+    assert np.allclose(poses[-1], start)
+    # the reference is continuous (no jumps between passes)
+    assert np.max(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)) < 0.002
+    # the planned pose along the passes matches each pass's own interpolation
+    assert np.allclose(traj.path_pose(0.03)[0], traj.passes[1].path_pose(0.01)[0])
+    assert np.allclose(traj.path_pose(0.03)[0][:3, 3], [0.01, 0.01, 0.8])
+
+
+def test_multi_pass_refuses_single_waypoint_passes():
+    from acquisition.trajectory import MultiPassTrajectory
+
+    waypoints, s, segment = _two_passes()
+    segment = segment.copy()
+    segment[-1] = 2
+    with pytest.raises(TrajectoryError, match="pass 2 has a single waypoint"):
+        MultiPassTrajectory(waypoints, s, segment, np.eye(4), TrajectoryParams())

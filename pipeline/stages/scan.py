@@ -26,7 +26,7 @@ from acquisition.robot_session import CONTROL_FIELDS, RobotSession
 from acquisition.scan_loop import ClosedLoopScan, ScanResult, frame_fields
 from acquisition.servo_features import FEATURE_NAMES
 from acquisition.surface_feedforward import SurfaceFeedforward
-from acquisition.trajectory import Phase, ScanTrajectory, along_axis
+from acquisition.trajectory import MultiPassTrajectory, Phase, ScanTrajectory, along_axis
 from acquisition.ultrasound import UltrasoundSimulator
 from pipeline import se3
 from pipeline.config import RunConfig
@@ -56,7 +56,11 @@ def prepare(config: RunConfig, plan: Plan, tissue, base_T_phantom: np.ndarray, s
                          replace(reach, check_offsets_m=(0.0,)))[0]
     check_path(m.model, m.data, m.probe_frame, waypoints, plan.s, q_start, reach)
     session.reset(q_start)
-    trajectory = ScanTrajectory(waypoints, plan.s, session.forward_kinematics(q_start), config.trajectory)
+    base_T_start = session.forward_kinematics(q_start)
+    if len(np.unique(plan.segment)) > 1:
+        trajectory = MultiPassTrajectory(waypoints, plan.s, plan.segment, base_T_start, config.trajectory)
+    else:
+        trajectory = ScanTrajectory(waypoints, plan.s, base_T_start, config.trajectory)
     feedforward = None
     if config.servo.controller == "pd_ff":
         feedforward = SurfaceFeedforward(SurfaceRaycaster(plan.surface_vertices_m, plan.surface_faces),
