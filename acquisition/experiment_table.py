@@ -90,14 +90,27 @@ def banded(summaries: list[dict], field: str, s_grid: np.ndarray) -> tuple[np.nd
     return out[0], out[1], out[2]
 
 
-def write_table(table: dict, out_dir: str | Path) -> tuple[Path, Path]:
-    """DIR/table.json and DIR/table.md."""
+def in_paper_shape(table: dict, mode: str = "with") -> dict:
+    """``{"paths": [{"path", "without", "with", "difference_pct"}, ...]}`` with servo setting ``mode`` as
+    "with" (the issue's table.json shape)."""
+    key = "difference_pct" if mode == "with" else f"difference_pct_{mode}"
+    return {"paths": [{"path": p["path"], "without": p["without"], "with": p[mode], "difference_pct": p[key]}
+                      for p in table["paths"] if "without" in p and mode in p]}
+
+
+def write_table(table: dict, out_dir: str | Path) -> list[Path]:
+    """DIR/table.json (the paper's PD as "with"), DIR/table_pd_ff.json (the same shape for the pd_ff servo,
+    when it ran) and DIR/table.md (every setting)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    js, md = out_dir / "table.json", out_dir / "table.md"
-    js.write_text(json.dumps(table, indent=2) + "\n")
-    md.write_text(table_markdown(table))
-    return js, md
+    written = [out_dir / "table.json"]
+    written[0].write_text(json.dumps(in_paper_shape(table), indent=2) + "\n")
+    if any("with_pd_ff" in p for p in table["paths"]):
+        written.append(out_dir / "table_pd_ff.json")
+        written[-1].write_text(json.dumps(in_paper_shape(table, "with_pd_ff"), indent=2) + "\n")
+    written.append(out_dir / "table.md")
+    written[-1].write_text(table_markdown(table))
+    return written
 
 
 def plot_figures(summaries: list[dict], out_dir: str | Path, points: int = 300) -> list[Path]:

@@ -8,8 +8,8 @@ feed-forward servo, ``repetitions`` times. Repetitions differ by seed: electroni
 noise, and the phantom placed again by hand (a further ``placement_error_mm`` / ``_deg`` on the true
 pose). Scans run in parallel over local processes (:mod:`pipeline.sweep`).
 
-Outputs in DIR: ``table.json`` / ``table.md`` (:mod:`acquisition.experiment_table`; "with" is the
-paper's PD, "with_pd_ff" the better controller), ``path<k>.png`` (Figs. 4 and 6), the curves in the
+Outputs in DIR: ``table.json`` (the issue's shape; "with" is the paper's PD), ``table_pd_ff.json`` (the
+same with the better controller as "with"), ``table.md`` (every setting; :mod:`acquisition.experiment_table`), ``path<k>.png`` (Figs. 4 and 6), the curves in the
 recording (``plots/experiment/...`` on the ``distance_mm`` timeline), ``pd_vs_pd_ff/path<k>.png`` (the
 two servos side by side) and ``runs.json`` (per-scan stop reasons and frame counts).
 """
@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import rerun as rr
 
-from acquisition.experiment_table import MODES, banded, experiment_table, plot_figures, write_table
+from acquisition.experiment_table import MODES, banded, experiment_table, in_paper_shape, plot_figures, write_table
 from acquisition.placement import true_base_T_phantom
 from acquisition.tissue_models import load_tissue_model
 from pipeline import se3
@@ -133,6 +133,7 @@ def run_experiment(config: "RunConfig", out_dir: str | Path, params: ExperimentP
     summaries = [o.result for o in outcomes]
     table = experiment_table(summaries)
     write_table(table, out_dir)
+    table = in_paper_shape(table) if not params.better_controller else table
     plot_figures([s for s in summaries if s["mode"] != "with_pd_ff"], out_dir)
     plot_figures([s for s in summaries if s["mode"] != "without"], out_dir / "pd_vs_pd_ff")
     (out_dir / "runs.json").write_text(json.dumps(

@@ -19,7 +19,7 @@ def test_tiny_experiment_writes_table_figures_and_recording(tmp_path):
     assert json.loads((tmp_path / "table.json").read_text()) == table
     assert [p["path"] for p in table["paths"]] == [1, 3]
     for entry in table["paths"]:
-        assert set(entry) >= {"path", "without", "with", "difference_pct"}
+        assert set(entry) == {"path", "without", "with", "difference_pct"}
         for key in ("without", "with"):
             assert set(entry[key]) >= {"mean_confidence", "force_mean_n", "force_max_n", "indentation_mean_mm"}
             assert 0.0 <= entry[key]["mean_confidence"] <= 1.0 and entry[key]["frames"] > 5

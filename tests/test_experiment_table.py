@@ -31,9 +31,12 @@ def test_table_shape_and_values(tmp_path):
     assert entry["with"]["indentation_mean_mm"] == pytest.approx(2.0)
     assert entry["without"]["contact_frames_pct"] == 0 and entry["with"]["contact_frames_pct"] == 100
     js, md = write_table(table, tmp_path)
-    assert json.loads(js.read_text()) == table
+    assert json.loads(js.read_text()) == {"paths": [{"path": 1, "without": entry["without"], "with": entry["with"],
+                                                     "difference_pct": entry["difference_pct"]}]}
     assert md.read_text().count("\n") == 4 and "+33.3" in table_markdown(table)
     runs.append(dict(_summary(1, True, 0, 0.9, 1.0, 1.0), mode="with_pd_ff"))
     assert experiment_table(runs)["paths"][0]["difference_pct_with_pd_ff"] == pytest.approx((0.9 - 0.45) / 0.45 * 100)
+    pd_ff = json.loads(write_table(experiment_table(runs), tmp_path)[1].read_text())["paths"][0]
+    assert pd_ff["with"]["mean_confidence"] == pytest.approx(0.9)
     pngs = plot_figures(runs, tmp_path)
     assert [p.name for p in pngs] == ["path1.png"] and pngs[0].stat().st_size > 10_000
