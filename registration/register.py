@@ -5,8 +5,8 @@ points re-shifted along the MRI skin normal at the estimate (the direction scan.
 measured in) and the fit refined, ``normal_passes`` times -> observability check at the result.
 
 When the contact points cannot fix all six degrees of freedom, the result says so and which directions,
-and the estimate keeps the assumed pose in those directions (too few points: the assumed pose entirely)
-instead of reporting whatever ICP slid to along them.
+and the estimate is refitted from the assumed pose moving only along the directions the points fix (too
+few points: the assumed pose entirely), instead of reporting whatever ICP slid to along the others.
 """
 
 from __future__ import annotations
@@ -51,6 +51,13 @@ class RegisterParams:
                                                     "last two schedule stages")
     min_points: int = param(50, lo=6, hi=10**7, doc="fewer contact points than this is under-constrained")
     min_eigenvalue: float = param(5e-4, lo=0.0, hi=1.0, doc="normalised Hessian eigenvalue below which a direction is free")
+    max_predicted_error_m: float = param(0.0005, lo=0.0, hi=1.0,
+                                         doc="a direction the data fix worse than this in translation (residual / "
+                                             "sqrt(eigenvalue x frames)), m, is free")
+    max_predicted_rotation_deg: float = param(0.5, lo=0.0, hi=90.0,
+                                              doc="a direction the data fix worse than this in rotation, deg, is free")
+    min_radius_m: float = param(0.02, lo=0.0, hi=1.0,
+                                doc="a contact patch of smaller RMS radius leaves its rotations free, m")
     max_correction_m: float = param(0.1, lo=0.0, hi=10.0,
                                     doc="a correction of the assumed pose beyond this translation is implausible, m")
     max_correction_deg: float = param(45.0, lo=0.0, hi=180.0,
@@ -122,13 +129,22 @@ def register_contacts(contacts: ContactPoints, target: SkinTarget, assumed_mri_T
                                                   params.schedule_m[-2:], params.kernel, params.kernel_ratio,
                                                   params.max_iterations)
             icp = rigid.RigidResult(T, float(last.fitness), float(last.inlier_rmse), params.schedule_m[-1], icp.start)
-    _, normals = target.closest(se3.apply(icp.mri_T_base, contacts.points_m))
+    mapped = se3.apply(icp.mri_T_base, contacts.points_m)
+    closest, normals = target.closest(mapped)
+    distance = np.abs(((mapped - closest) * normals).sum(axis=1))
+    inliers = distance[distance <= params.schedule_m[-1]]
+    residual = float(np.sqrt(np.mean(inliers**2))) if len(inliers) else float(params.schedule_m[-1])
     obs = observability.analyse(contacts.points_m, normals @ icp.mri_T_base[:3, :3], params.min_points,
-                                params.min_eigenvalue)
+                                params.min_eigenvalue, max(residual, 1e-6), len(np.unique(contacts.frame)),
+                                params.max_predicted_error_m, np.deg2rad(params.max_predicted_rotation_deg),
+                                params.min_radius_m)
     result = icp.mri_T_base
     if not obs.constrained and assumed_mri_T_base is not None:
-        result = (np.asarray(assumed_mri_T_base, float) if obs.n_points < params.min_points
-                  else observability.restrict_update(icp.mri_T_base, assumed_mri_T_base, obs))
+        result = np.asarray(assumed_mri_T_base, float)
+        if obs.n_points >= params.min_points:
+            result = rigid.refine_in_subspace(contacts.points_m, target, result, obs.eigenvectors[:, ~obs.free_mask],
+                                              obs.centre_m, obs.length_m,
+                                              tuple(params.kernel_ratio * d for d in params.schedule_m))
     reg = Registration(result, icp, obs, contacts, assumed_mri_T_base)
     c = reg.correction if icp.start == "assumed" else None   # a global start does not lean on the assumed pose
     if c is not None and (c["translation_mm"] > 1e3 * params.max_correction_m or c["rotation_deg"] > params.max_correction_deg):

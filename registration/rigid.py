@@ -125,3 +125,39 @@ def register_rigid(points_m: np.ndarray, outward_normals: np.ndarray, target: Sk
         T, last = refine_point_to_plane(source, target, init, schedule_m, kernel, kernel_ratio, max_iterations)
         results.append(RigidResult(T, float(last.fitness), float(last.inlier_rmse), schedule_m[-1], "global"))
     return max(results, key=lambda r: (round(r.fitness, 3), -r.inlier_rmse_m))
+
+
+def refine_in_subspace(points_m: np.ndarray, target: SkinTarget, mri_T_base: np.ndarray, basis: np.ndarray,
+                       centre_m: np.ndarray, length_m: float, kernels_m: tuple[float, ...],
+                       iterations: int = 30) -> np.ndarray:
+    """Point-to-plane Gauss-Newton (Tukey-weighted at each of ``kernels_m`` in turn, coarse to fine; exact
+    closest points on the mesh) that moves the base
+    points only along the columns of ``basis`` (6, k): twists (t, w L) about ``centre_m`` with rotations
+    scaled by ``length_m``, as :mod:`registration.observability` gives them. Directions outside the basis
+    keep their value of ``mri_T_base``: an under-constrained registration fixes only what it can."""
+    T = np.asarray(mri_T_base, float)
+    if basis.shape[1] == 0:
+        return T
+    C = se3.make(translation=centre_m)
+    for kernel_m in kernels_m:
+        T = _gauss_newton_in_subspace(points_m, target, T, basis, C, centre_m, length_m, kernel_m, iterations)
+    return T
+
+
+def _gauss_newton_in_subspace(points_m, target, T, basis, C, centre_m, length_m, kernel_m, iterations):
+    for _ in range(iterations):
+        mapped = se3.apply(T, points_m)
+        closest, normals = target.closest(mapped)
+        r = ((mapped - closest) * normals).sum(axis=1)
+        m = normals @ T[:3, :3]                                   # normals in base coordinates
+        J = np.hstack([m, np.cross(points_m - centre_m, m) / length_m]) @ basis
+        w = np.where(np.abs(r) < kernel_m, (1 - (r / kernel_m) ** 2) ** 2, 0.0)
+        H = J.T @ (w[:, None] * J)
+        if not np.isfinite(H).all() or np.linalg.matrix_rank(H) < basis.shape[1]:
+            break
+        x = basis @ np.linalg.solve(H, -J.T @ (w * r))
+        x[3:] /= length_m
+        T = T @ C @ se3.exp(x) @ se3.inv(C)
+        if np.linalg.norm(x[:3]) < 1e-9 and np.linalg.norm(x[3:]) < 1e-9:
+            break
+    return T

@@ -10,7 +10,7 @@ import trimesh
 
 from pipeline import se3
 from registration.contact_points import ContactPoints
-from registration.observability import analyse, restrict_update
+from registration.observability import analyse
 from registration.register import RegisterParams, register_contacts
 from registration.skin_target import SkinTarget
 
@@ -96,10 +96,30 @@ def test_flat_patch_registration_fixes_only_what_it_can():
     np.testing.assert_allclose(reg.mri_T_base[:2, 3], assumed[:2, 3], atol=1e-5)
 
 
-def test_restrict_update_keeps_everything_when_nothing_is_free():
-    rng = np.random.default_rng(5)
-    d = rng.normal(size=(500, 3))
+def _cap(rng, n=2000, scale=0.06):
+    d = rng.normal(size=(n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    obs = analyse(0.05 * d * [1, 0.8, 1.2], d)
-    estimate = se3.make(se3.rotation_about([1, 2, 3], 0.1), (0.01, -0.02, 0.03))
-    np.testing.assert_allclose(restrict_update(estimate, np.eye(4), obs), estimate, atol=1e-12)
+    d = d[d[:, 2] < -0.3] * [1.0, 0.85, 1.3]
+    normals = d / np.array([1.0, 0.85, 1.3]) ** 2
+    return scale * d + [0.55, 0, 0.85], normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def test_directions_the_noise_leaves_loose_are_free():
+    """A weakly curved direction is fixed by many frames with a small residual, not by a few noisy ones."""
+    points, normals = _cap(np.random.default_rng(6))
+    assert analyse(points, normals, residual_m=2e-4, n_independent=1000).constrained
+    loose = analyse(points, normals, residual_m=2e-3, n_independent=5)
+    assert not loose.constrained and "fixed only to" in loose.reason
+    assert all(d.predicted_error_m > 0 for d in loose.free)
+
+
+def test_a_small_patch_leaves_its_rotations_free():
+    points, normals = _cap(np.random.default_rng(7), scale=0.012)
+    obs = analyse(points, normals, min_radius_m=0.02)
+    assert not obs.constrained and "RMS radius" in obs.reason
+    free = obs.eigenvectors[:, obs.free_mask]
+    for axis in np.eye(3):                                 # the rotations about the centroid are (mostly) free
+        twist = np.concatenate([np.zeros(3), axis])
+        assert np.linalg.norm(free.T @ twist) > 0.8
+    assert "rotation" in {d.kind for d in obs.free}
+    assert analyse(points, normals).constrained
