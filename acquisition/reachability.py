@@ -1,8 +1,9 @@
 """Check a planned path against the robot BEFORE it moves: every waypoint reachable, within joint limits.
 
 Inverse kinematics by damped least squares on pinocchio's frame Jacobian (local frame), warm-started
-from the previous waypoint's solution so the whole path is one continuous joint-space branch (the
-arm has 7 joints for a 6-DoF pose; the redundancy is resolved by the minimum-norm step). Joint limits are enforced while iterating (clamped, with a margin); a waypoint is refused when
+from the previous waypoint's solution so the whole path is one continuous joint-space branch. The arm
+has 7 joints for a 6-DoF pose: the redundancy is spent, in the Jacobian's null space, on moving every
+joint towards the middle of its range, so the solver does not run into a limit a better posture avoids. Joint limits are enforced while iterating (clamped, with a margin); a waypoint is refused when
 
 - the pose cannot be reached (residual above the tolerance after the iterations), or
 - reaching it needs a joint within ``limit_margin_rad`` of its limit.
@@ -33,7 +34,10 @@ class ReachabilityParams:
     rotation_tolerance_rad: float = param(1e-3, lo=1e-6, hi=0.1, doc="accepted rotation residual, rad")
     limit_margin_rad: float = param(0.1, lo=0.0, hi=0.5, doc="required distance from every joint limit, rad")
     damping: float = param(0.05, lo=1e-6, hi=10.0, doc="damped-least-squares damping (m, rad scale)")
-    iterations: int = param(200, lo=1, hi=10000, doc="largest number of IK iterations per waypoint")
+    iterations: int = param(400, lo=1, hi=10000, doc="largest number of IK iterations per waypoint")
+    posture_gain: float = param(0.1, lo=0.0, hi=1.0,
+                                doc="null-space step towards mid-range joints per iteration, for the first half "
+                                    "of the iterations (0: minimum-norm steps only)")
     check_offsets_m: tuple[float, ...] = param((0.0,), lo=-0.3, hi=0.3,
                                                doc="also check each waypoint moved by these distances along its "
                                                    "probe axis (e.g. the servo's bound), m")
@@ -55,17 +59,22 @@ def solve_ik(model: pin.Model, data: pin.Data, frame_id: int, base_T_target: np.
     lo = model.lowerPositionLimit + params.limit_margin_rad if respect_limits else np.full(model.nq, -np.inf)
     hi = model.upperPositionLimit - params.limit_margin_rad if respect_limits else np.full(model.nq, np.inf)
     q = np.clip(np.asarray(q_start, float).copy(), lo, hi)
+    middle = 0.5 * (model.lowerPositionLimit + model.upperPositionLimit)
     eye = np.eye(6)
-    for _ in range(params.iterations):
+    for iteration in range(params.iterations):
         pin.forwardKinematics(model, data, q)
         current = pin.updateFramePlacement(model, data, frame_id)
         err = pin.log6(current.actInv(target)).vector
-        if np.linalg.norm(err[:3]) < params.position_tolerance_m and np.linalg.norm(err[3:]) < params.rotation_tolerance_rad:
+        posture = iteration < params.iterations // 2 and params.posture_gain > 0
+        if (not posture and np.linalg.norm(err[:3]) < params.position_tolerance_m
+                and np.linalg.norm(err[3:]) < params.rotation_tolerance_rad):
             break
         # d err / dq = -Jlog6(target^-1 current) J_local (pinocchio's IK example); step against it
         J = pin.Jlog6(target.actInv(current)) @ pin.computeFrameJacobian(model, data, q, frame_id, pin.LOCAL)
-        JJt = J @ J.T + params.damping**2 * eye
-        dq = J.T @ np.linalg.solve(JJt, err)
+        J_pinv = J.T @ np.linalg.inv(J @ J.T + params.damping**2 * eye)
+        dq = J_pinv @ err
+        if posture:  # the first half; then converge on the pose alone (damping leaks the null space)
+            dq += (np.eye(model.nv) - J_pinv @ J) @ (params.posture_gain * (middle - q))
         q = np.clip(pin.integrate(model, q, dq), lo, hi)
     pin.forwardKinematics(model, data, q)
     current = pin.updateFramePlacement(model, data, frame_id)

@@ -59,3 +59,18 @@ def test_waypoint_past_a_joint_limit_is_named(robot):
     with pytest.raises(ReachabilityError, match=r"waypoint 1 .*joint A1"):
         check_path(limited, limited.createData(), fid, np.stack([target, Rz @ target]), np.array([0, 0.5]),
                    Q_ELBOW_SIDE, ReachabilityParams())
+
+
+def test_posture_term_keeps_joints_away_from_limits_at_the_same_pose():
+    from acquisition.robot_model import HOME_Q, RobotModel
+
+    robot = RobotModel()
+    target = robot.base_T_probe(HOME_Q)
+    q_start = HOME_Q + np.array([0.0, 0.0, 0.8, 0.0, 0.0, 0.0, 0.0])  # the redundant joint A3 turned aside
+    plain = solve_ik(robot.model, robot.data, robot.probe_frame, target, q_start, ReachabilityParams(posture_gain=0.0))
+    posture = solve_ik(robot.model, robot.data, robot.probe_frame, target, q_start, ReachabilityParams(posture_gain=0.1))
+    assert plain.converged and posture.converged
+    assert np.allclose(robot.base_T_probe(posture.q), target, atol=1e-3)
+    middle = 0.5 * (robot.model.lowerPositionLimit + robot.model.upperPositionLimit)
+    # the null-space step descends the squared distance to mid-range without moving the probe
+    assert np.sum((posture.q - middle) ** 2) < 0.98 * np.sum((plain.q - middle) ** 2)
