@@ -88,7 +88,9 @@ FIGURES: dict[str, tuple[Figure, ...]] = {
                "follows the tracked poses"),
     ),
     "register": (
-        Figure("status", _get("status"), EXACT, "a line scan leaves the same direction free"),
+        Figure("status", _get("status"), EXACT, "a 20 mm line on the extruded phantom cannot fix all six directions"),
+        Figure("free_directions", lambda f: len(f["free_directions"]), EXACT, "the same contact patch leaves the "
+               "same directions free"),
         Figure("contact_points", _get("contact_points"), {"rel": 0.05}, "coupled lines of the scan's frames"),
         Figure("translation_error_mm", _get("pose_error_translation_m", 1e3), {"abs": 0.1}, "ICP on the "
                "scan's contact points; seeded skin sampling"),
