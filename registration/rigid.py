@@ -95,36 +95,53 @@ def global_alignment(points_m: np.ndarray, outward_normals: np.ndarray, target: 
     return np.asarray(result.transformation)
 
 
+def symmetry_turns(target: SkinTarget) -> list[np.ndarray]:
+    """The identity and the turns by 180 deg about the skin's three principal axes through its centroid
+    (MRI frame, 4x4 each): the poses a nearly symmetric skin cannot tell apart by shape."""
+    v = target.vertices_m
+    centre = v.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov((v - centre).T))
+    C = se3.make(translation=centre)
+    return [np.eye(4)] + [C @ se3.make(se3.rotation_about(axes[:, i], np.pi)) @ se3.inv(C) for i in range(3)]
+
+
 def register_rigid(points_m: np.ndarray, outward_normals: np.ndarray, target: SkinTarget,
                    assumed_mri_T_base: np.ndarray | None, start: str = "auto",
                    schedule_m: tuple[float, ...] = DEFAULT_SCHEDULE_M, kernel: str = "tukey",
                    kernel_ratio: float = 0.5, max_iterations: int = 30, min_fitness: float = 0.9,
-                   seed: int = 0) -> RigidResult:
+                   seed: int = 0, max_correction_deg: float = 45.0) -> RigidResult:
     """Register contact points (N, 3, base frame) to the skin target; returns mri_T_base.
 
-    ``start``: ``"assumed"`` refines from ``assumed_mri_T_base``; ``"global"`` from a global alignment;
-    ``"auto"`` from the assumed pose, falling back to the global start when the result's fitness at the
-    finest distance is below ``min_fitness`` (the assumed pose was too far), keeping the better of the two.
+    ``start``: ``"assumed"`` refines from ``assumed_mri_T_base``; ``"global"`` from a global alignment and
+    its turns by 180 deg about the skin's principal axes (:func:`symmetry_turns`: a breast is nearly
+    symmetric, so features alone cannot tell upright from turned over); ``"auto"`` from the assumed pose,
+    falling back to the global starts when the result's fitness at the finest distance is below
+    ``min_fitness`` or it turned the assumed pose by more than ``max_correction_deg`` (the assumed pose
+    was too far). The best fit wins; fits within 0.005 of it are tied,
+    and the tie goes to the one closest in rotation to the assumed pose.
     """
     if start not in ("assumed", "global", "auto"):
         raise ValueError(f"unknown registration start {start!r}; use 'assumed', 'global' or 'auto'")
     if assumed_mri_T_base is None and start != "global":
         start = "global"
     source = point_cloud(points_m)
-    candidates = []
-    if start in ("assumed", "auto"):
-        candidates.append(("assumed", se3.check_rigid(assumed_mri_T_base, "assumed mri_T_base")))
-    if start == "global":
-        candidates.append(("global", global_alignment(points_m, outward_normals, target, seed=seed)))
+
+    def refined(name: str, init: np.ndarray) -> RigidResult:
+        T, last = refine_point_to_plane(source, target, init, schedule_m, kernel, kernel_ratio, max_iterations)
+        return RigidResult(T, float(last.fitness), float(last.inlier_rmse), schedule_m[-1], name)
+
     results = []
-    for name, init in candidates:
-        T, last = refine_point_to_plane(source, target, init, schedule_m, kernel, kernel_ratio, max_iterations)
-        results.append(RigidResult(T, float(last.fitness), float(last.inlier_rmse), schedule_m[-1], name))
-    if start == "auto" and results[0].fitness < min_fitness:
-        init = global_alignment(points_m, outward_normals, target, seed=seed)
-        T, last = refine_point_to_plane(source, target, init, schedule_m, kernel, kernel_ratio, max_iterations)
-        results.append(RigidResult(T, float(last.fitness), float(last.inlier_rmse), schedule_m[-1], "global"))
-    return max(results, key=lambda r: (round(r.fitness, 3), -r.inlier_rmse_m))
+    if start in ("assumed", "auto"):
+        results.append(refined("assumed", se3.check_rigid(assumed_mri_T_base, "assumed mri_T_base")))
+    if start == "global" or results[0].fitness < min_fitness or np.rad2deg(
+            se3.distance(se3.inv(results[0].mri_T_base), se3.inv(assumed_mri_T_base))[1]) > max_correction_deg:
+        aligned = global_alignment(points_m, outward_normals, target, seed=seed)
+        results += [refined("global", turn @ aligned) for turn in symmetry_turns(target)]
+    best = max(r.fitness for r in results)
+    tied = [r for r in results if r.fitness >= best - 0.005]
+    if assumed_mri_T_base is None:
+        return min(tied, key=lambda r: r.inlier_rmse_m)
+    return min(tied, key=lambda r: se3.distance(se3.inv(r.mri_T_base), se3.inv(assumed_mri_T_base))[1])
 
 
 def refine_in_subspace(points_m: np.ndarray, target: SkinTarget, mri_T_base: np.ndarray, basis: np.ndarray,
