@@ -146,7 +146,7 @@ def register_contacts(contacts: ContactPoints, target: SkinTarget, assumed_mri_T
                                               obs.centre_m, obs.length_m,
                                               tuple(params.kernel_ratio * d for d in params.schedule_m))
     reg = Registration(result, icp, obs, contacts, assumed_mri_T_base)
-    c = reg.correction if icp.start == "assumed" else None   # a global start does not lean on the assumed pose
+    c = reg.correction if params.start != "global" else None   # a requested global start ignores the assumed pose
     if c is not None and (c["translation_mm"] > 1e3 * params.max_correction_m or c["rotation_deg"] > params.max_correction_deg):
         reg = Registration(result, icp, obs, contacts, assumed_mri_T_base,
                            f"the registration moved the assumed pose by {c['translation_mm']:.1f} mm and "
