@@ -5,7 +5,8 @@ Sample points on the probe face (one row across the elevation under each scan li
 penetration ``delta_i`` is its depth below the surface, from the nearest surface point and its outward
 normal (open3d ``RaycastingScene.compute_closest_points``, Embree). The nearest points are re-queried when
 a face point has moved more than ``requery_distance_m`` along the surface since the last query; in
-between, the penetration is measured against the tangent plane at the cached nearest point (exact on flat
+between, the penetration is measured against the tangent plane at the cached nearest point, and counts
+only for a point lying along that point's normal (not off to the side of an edge or corner) (exact on flat
 facets and for motion along the normal; after a slide d on a surface of curvature radius r the error is
 ~ d^2 / (2 r) on a smooth surface and ~ d e / r on facets of size e: 0.04-0.1 mm at the default 2 mm on a
 50-80 mm radius).
@@ -143,8 +144,13 @@ def _contact_kernel(points, R_probe, p_probe, w_base, v_base, R_phantom, p_phant
         sx, sy, sz = x[i, 0] - queried_at[i, 0], x[i, 1] - queried_at[i, 1], x[i, 2] - queried_at[i, 2]
         sn = sx * nx + sy * ny + sz * nz
         moved = max(moved, (sx - sn * nx) ** 2 + (sy - sn * ny) ** 2 + (sz - sn * nz) ** 2)
-        d = -((x[i, 0] - nearest[i, 0]) * nx + (x[i, 1] - nearest[i, 1]) * ny + (x[i, 2] - nearest[i, 2]) * nz)
-        if d <= 0.0:
+        ox, oy, oz = x[i, 0] - nearest[i, 0], x[i, 1] - nearest[i, 1], x[i, 2] - nearest[i, 2]
+        d = -(ox * nx + oy * ny + oz * nz)
+        # Below the tangent plane only counts as inside when the point lies (nearly) along the normal of its
+        # nearest surface point: a point outside whose nearest point is on an edge or a corner can lie below
+        # that triangle's plane far off to the side. Between queries the offset grows by at most ``requery``.
+        lateral = ox * ox + oy * oy + oz * oz - d * d
+        if d <= 0.0 or lateral > 4.0 * requery * requery:
             depth[i] = 0.0
             continue
         depth[i] = d

@@ -65,6 +65,18 @@ def test_tilted_probe_penetrates_as_the_plane_says_and_torques_towards_flat():
     assert moment_probe[1] * tilt < 0
 
 
+def test_a_probe_far_below_the_paper_phantom_is_not_in_contact():
+    # 45-60 mm below the phantom's tilted section the nearest surface points lie on edges, and the face
+    # points lie below those triangles' planes although they are outside the tissue.
+    from acquisition.paper_phantom import PaperPhantomParams, build_paper_phantom
+
+    phantom = build_paper_phantom(PaperPhantomParams())
+    contact = TissueContact(phantom.surface_vertices_m, phantom.surface_faces)
+    far = se3.make(np.diag([-1.0, -1.0, 1.0]), (0.0062, -0.05, -0.11))
+    state = contact.evaluate(far)
+    assert state.penetration_m.max() == 0.0 and np.linalg.norm(state.force_phantom_n) == 0.0
+
+
 def test_damping_and_friction():
     params = ContactParams(hunt_crossley_alpha_s_per_m=0.5, friction_coefficient=0.2)
     contact = TissueContact(slab().vertices, slab().faces, PROBE, params)
