@@ -22,7 +22,9 @@ import numpy as np  # noqa: E402
 
 from pipeline import summary  # noqa: E402
 from pipeline.params import to_dict  # noqa: E402
-from pipeline.store.scan import Scan  # noqa: E402
+from pipeline import se3  # noqa: E402
+from pipeline.store.plan import read_plan  # noqa: E402
+from pipeline.store.scan import Scan, read_scan  # noqa: E402
 
 REPORT_FILE = "report.md"
 CONFIG_FILE = "config.json"
@@ -59,6 +61,7 @@ def write_report(out_dir: str | Path, config=None) -> Path:
     lines += _scan_section(loaded["scan"], figures["scan"], figures_dir)
     lines += _reconstruct_section(loaded["reconstruct"], figures["reconstruct"], figures_dir)
     lines += _register_section(out_dir, loaded["register"], figures["register"])
+    lines += _recalibration_section(out_dir, figures["scan"])
     path = out_dir / REPORT_FILE
     tmp = path.with_name(path.name + ".partial")
     tmp.write_text("\n".join(lines) + "\n")
@@ -338,6 +341,43 @@ def _volume_figure(volume, path: Path) -> Path:
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
+
+
+def _recalibration_section(out_dir: Path, before: dict | None) -> list[str]:
+    """Before/after of ``rbus run --recalibrate``: the scan on the assumed pose against the scan re-planned
+    on the registered pose (``DIR/recalibrated/``); nothing when no re-scan was made."""
+    rescan = out_dir / summary.RECALIBRATED_DIR / summary.SCAN_FILE
+    if not rescan.is_file() or before is None:
+        return []
+    after = summary.scan_figures(read_scan(rescan))
+    rows = [("mean confidence (top section, along the path)", "mean_confidence_scan", "{:.3f}", 1.0),
+            ("frames in contact (along the path)", "contact_fraction_scan", "{:.0f} %", 100.0),
+            ("indentation of coupled lines (mm)", "indentation_mean_scan_mm", "{:.2f}", 1.0),
+            ("contact force in contact (N)", "force_mean_scan_n", "{:.2f}", 1.0)]
+
+    def cell(f, key, fmt, scale):
+        return fmt.format(scale * f[key]) if key in f else "not recorded"
+
+    lines = ["## Recalibration", "",
+             f"The path re-planned on the registered phantom pose and scanned again (`{summary.RECALIBRATED_DIR}/`).", "",
+             "| | assumed pose | registered pose |", "|---|---|---|"]
+    lines += [f"| {title} | {cell(before, key, fmt, scale)} | {cell(after, key, fmt, scale)} |"
+              for title, key, fmt, scale in rows]
+    errors = [_calibration_error(folder / summary.PLAN_FILE) for folder in (out_dir, out_dir / summary.RECALIBRATED_DIR)]
+    if all(e is not None for e in errors):
+        lines.append("| plan's phantom pose against the truth | " + " | ".join(
+            f"{t * 1e3:.2f} mm, {np.degrees(r):.2f} deg" for t, r in errors) + " |")
+    return lines + [""]
+
+
+def _calibration_error(plan_file: Path) -> tuple[float, float] | None:
+    """Translation (m) and rotation (rad) of a plan's assumed base_T_phantom from the true one, if known."""
+    if not plan_file.is_file():
+        return None
+    plan = read_plan(plan_file, with_ground_truth=True)
+    if plan.true_base_T_phantom is None:
+        return None
+    return se3.distance(plan.base_T_phantom, plan.true_base_T_phantom)
 
 
 def _register_section(out_dir: Path, doc, f: dict | None) -> list[str]:

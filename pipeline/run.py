@@ -103,10 +103,16 @@ def run_stages(stages: list[Stage], config: RunConfig, out_dir: Path, force: boo
     return done
 
 
-def main_job() -> list[Stage]:
-    """The stages of ``rbus run``, in order: plan, scan, reconstruct (+ .mha/.nrrd), register, report."""
+def main_job(recalibrate: bool = False) -> list[Stage]:
+    """The stages of ``rbus run``, in order: plan, scan, reconstruct (+ .mha/.nrrd), register, report.
+
+    ``recalibrate`` adds, before the report, a second plan on the registered ``base_T_phantom`` and a
+    second scan of it, into ``DIR/recalibrated/``; the report compares the two scans.
+    """
     from pipeline import report
     from pipeline.stages import plan, reconstruct, register, scan
+    from pipeline.summary import RECALIBRATED_DIR
+    from registration.report import read_registered_pose
 
     def scan_stage(config: RunConfig, out_dir: Path) -> None:
         scan.run(config, out_dir, force=True)  # the runner decided it must be redone
@@ -114,16 +120,34 @@ def main_job() -> list[Stage]:
     def reconstruct_stage(config: RunConfig, out_dir: Path) -> None:
         reconstruct.run(config, out_dir, exports=(out_dir / "volume.mha", out_dir / "volume.nrrd"))
 
+    def replan_stage(config: RunConfig, out_dir: Path) -> None:
+        registered = read_registered_pose(out_dir / register.REGISTRATION_FILE)
+        plan.run(config, out_dir / RECALIBRATED_DIR, base_T_phantom=registered)
+
+    def rescan_stage(config: RunConfig, out_dir: Path) -> None:
+        scan.run(config, out_dir / RECALIBRATED_DIR, force=True)
+
     # The scan reads the plan through plan.h5 and depends on every section but the downstream stages'.
     scan_sections = tuple(f.name for f in dataclasses.fields(RunConfig)
                           if f.name not in ("seed", "plan", "experiment", "reconstruct", "register"))
-    return [
+    stages = [
         Stage("plan", plan.run, outputs=(plan.PLAN_FILE,), sections=("tissue", "plan", "placement")),
         Stage("scan", scan_stage, outputs=(scan.SCAN_FILE,), inputs=(plan.PLAN_FILE,), sections=scan_sections),
         Stage("reconstruct", reconstruct_stage, outputs=("volume.h5", "volume.mha", "volume.nrrd"),
               inputs=(scan.SCAN_FILE,), sections=("reconstruct",)),
         Stage("register", register.run, outputs=(register.REGISTRATION_FILE,),
               inputs=(plan.PLAN_FILE, scan.SCAN_FILE, "volume.h5"), sections=("register", "tissue")),
-        Stage("report", lambda config, out_dir: report.write_report(out_dir, config), outputs=("report.md",),
-              inputs=(plan.PLAN_FILE, scan.SCAN_FILE, "volume.h5", register.REGISTRATION_FILE)),
     ]
+    report_inputs = (plan.PLAN_FILE, scan.SCAN_FILE, "volume.h5", register.REGISTRATION_FILE)
+    if recalibrate:
+        replanned = f"{RECALIBRATED_DIR}/{plan.PLAN_FILE}"
+        rescanned = f"{RECALIBRATED_DIR}/{scan.SCAN_FILE}"
+        stages += [
+            Stage("replan", replan_stage, outputs=(replanned,), inputs=(register.REGISTRATION_FILE,),
+                  sections=("tissue", "plan", "placement")),
+            Stage("rescan", rescan_stage, outputs=(rescanned,), inputs=(replanned,), sections=scan_sections),
+        ]
+        report_inputs += (rescanned,)
+    stages.append(Stage("report", lambda config, out_dir: report.write_report(out_dir, config),
+                        outputs=("report.md",), inputs=report_inputs))
+    return stages

@@ -30,6 +30,7 @@ from pipeline.store.volume import Volume, read_volume
 
 PLAN_FILE, SCAN_FILE, VOLUME_FILE, REGISTRATION_FILE = "plan.h5", "scan.h5", "volume.h5", "registration.json"
 STAGE_FILES = {"plan": PLAN_FILE, "scan": SCAN_FILE, "reconstruct": VOLUME_FILE, "register": REGISTRATION_FILE}
+RECALIBRATED_DIR = "recalibrated"  # `rbus run --recalibrate`: re-plan and re-scan on the registered pose
 # Labels that are not breast tissue: the chest wall (muscle, bone) above the breast, air and coupling gel.
 NOT_BREAST = tuple(LABEL[name] for name in ("air", "gel", "muscle", "bone"))
 
@@ -75,8 +76,8 @@ def scan_figures(scan: Scan) -> dict:
     ran with, lambda/beta activity and the lowest tank level.
 
     Averages are over SCAN-phase frames (``*_scan``); maxima over every recorded frame or control row.
-    A frame is in contact when its contact force is positive. lambda is active below 1 (energy limit),
-    beta above 1 (power limit).
+    A frame is in contact when its contact force is positive; the indentation is averaged over coupled
+    scan lines. lambda is active below 1 (energy limit), beta above 1 (power limit).
     """
     frames, control = scan.frames, scan.control
     in_scan = scan_phase_mask(scan)
@@ -95,6 +96,10 @@ def scan_figures(scan: Scan) -> dict:
         out["force_max_n"] = float(force.max())
     if "contact_fraction" in frames and in_scan.any():
         out["coupled_lines_scan"] = float(np.mean(frames["contact_fraction"][in_scan]))
+    if "indentation_m" in frames and "coupled" in frames and in_scan.any():
+        pressed = np.where(frames["coupled"][in_scan], np.maximum(frames["indentation_m"][in_scan], 0.0), np.nan)
+        if np.isfinite(pressed).any():
+            out["indentation_mean_scan_mm"] = float(np.nanmean(pressed) * 1e3)
     for key, field, limit in (("energy_max_j", "total_energy_j", "max_energy_j"),
                               ("power_max_w", "motion_power_w", "max_power_w")):
         if field in control and len(control[field]):
