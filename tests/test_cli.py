@@ -7,6 +7,7 @@ import sys
 
 import pytest
 
+from pipeline import cli
 from pipeline.cli import build_parser, main
 
 
@@ -47,3 +48,31 @@ def test_view_without_display_says_how(tmp_path, capsys, monkeypatch):
 def test_bench_lists_and_refuses_unknown(capsys):
     assert main(["bench", "--list"]) == 0
     assert main(["bench", "no-such-benchmark"]) == 2
+
+
+def test_help_lists_commands_without_importing_them():
+    code = ("import sys; from pipeline.cli import main\n"
+            "try: main(['--help'])\nexcept SystemExit: pass\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('pipeline.commands.', 'acquisition', 'numpy'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "register-montecarlo" in out.stdout
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_a_broken_command_module_breaks_only_itself(tmp_path, monkeypatch, capsys):
+    package = tmp_path / "fake_commands"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "good.py").write_text('HELP = "works"\ndef add_arguments(p):\n    p.add_argument("x")\n'
+                                     'def run(args):\n    print("ran", args.x)\n')
+    (package / "broken.py").write_text('HELP = "fails to import"\nimport no_such_module_anywhere\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(cli, "COMMANDS_PACKAGE", "fake_commands")
+    assert main(["good", "7"]) == 0
+    assert "ran 7" in capsys.readouterr().out
+    assert main(["broken"]) == 1
+    err = capsys.readouterr().err
+    assert "fake_commands.broken failed to import" in err and "no_such_module_anywhere" in err
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "fails to import" in capsys.readouterr().out

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 
 import numpy as np
 import pytest
 import trimesh
 
-from pipeline import cli, se3
+from pipeline import se3
 from pipeline.cli import main
 from acquisition.planning import PlanParams
 from pipeline.stages.plan import make_plan
@@ -21,15 +20,6 @@ from registration.report import read_registered_pose
 from registration.synthetic_scan import SyntheticScanParams, default_case, write_scan
 
 SMALL = SyntheticScanParams(frame_spacing_m=0.004, line_spacing_m=0.012, tracking_noise_m=0.0001)  # few frames: less noise
-
-
-@pytest.fixture(autouse=True)
-def register_commands_only(monkeypatch):
-    """The CLI with only the commands under test, so these tests do not depend on every other
-    command module importing (the real discovery is tested in test_cli.py)."""
-    modules = [(name, importlib.import_module(f"pipeline.commands.{name.replace('-', '_')}"))
-               for name in ("register", "register-montecarlo")]
-    monkeypatch.setattr(cli, "_command_modules", lambda: iter(modules))
 
 
 @pytest.fixture(scope="module")
