@@ -7,7 +7,8 @@ d+ (end at +x) and d- give the adjustment the model says the reference needs in 
     z_needed(s)     = (d+ + d-) / 2                      (push along the probe axis)
     theta_needed(s) = -atan((d+ - d-) / aperture)         (rotation about y; + x end deeper -> negative)
 
-The servo adds their rates, d/ds · ds/dt, so on path 1 (the plan itself) it adds nearly nothing and on
+The servo adds their rates, d/ds · ds/dt (ds/dt the reference's speed there, slower where the plan
+turns sharply), so on path 1 (the plan itself) it adds nearly nothing and on
 the variants with constant z or orientation it predicts the change the reference leaves out; the PD on
 the confidence map corrects what the model gets wrong (calibration error, deformation).
 """
@@ -39,7 +40,7 @@ class SurfaceFeedforward:
 
     def __init__(self, raycaster: SurfaceRaycaster, base_T_phantom: np.ndarray, trajectory: ScanTrajectory,
                  probe: ProbeParams, step_m: float = 5e-4):
-        self.speed_m_s = trajectory.params.scan_speed_m_s
+        self._speed_at = trajectory.speed_at
         n = max(2, int(np.ceil(trajectory.length_m / step_m)) + 1)
         self.s_m = np.linspace(0.0, trajectory.length_m, n)
         phantom_T_ref = se3.inv(base_T_phantom) @ trajectory.path_pose(self.s_m)
@@ -60,8 +61,9 @@ class SurfaceFeedforward:
         """(dz/dt m/s, dtheta/dt rad/s) at arc length ``s_m``; zero while the reference is not moving."""
         if not moving:
             return 0.0, 0.0
-        return (float(np.interp(s_m, self.s_m, self._dz_ds)) * self.speed_m_s,
-                float(np.interp(s_m, self.s_m, self._dtheta_ds)) * self.speed_m_s)
+        speed = self._speed_at(s_m)
+        return (float(np.interp(s_m, self.s_m, self._dz_ds)) * speed,
+                float(np.interp(s_m, self.s_m, self._dtheta_ds)) * speed)
 
 
 def _fill_gaps(values: np.ndarray) -> np.ndarray:

@@ -5,7 +5,8 @@ Phases, in order (:class:`Phase`)::
     APPROACH  start pose -> hover pose ``approach_height_m`` back along the probe axis from waypoint 0
     DESCEND   hover -> waypoint 0 at ``descend_speed_m_s``
     SETTLE    hold waypoint 0 for ``settle_s`` (the servo finds contact)
-    SCAN      the reference advances along the path at ``scan_speed_m_s`` (s = v t)
+    SCAN      the reference advances along the path at ``scan_speed_m_s``, slower where the plan turns
+              faster than ``max_rotation_rate_rad_s`` at that speed (:func:`scan_timing`)
     LIFT      back along the probe axis by ``lift_height_m`` from the last waypoint
     RETRACT   lifted pose -> start pose
     DONE      hold the start pose
@@ -15,8 +16,9 @@ per pass, each approaching from where the previous one lifted off, and only the 
 
 Point-to-point phases follow a quintic (minimum-jerk) time profile; poses between two poses are
 interpolated linearly in position and by slerp in rotation (:func:`pipeline.se3.interpolate`), so the
-reference is continuous with zero velocity at phase boundaries (except SCAN, which moves at constant
-speed). The servo adjusts the reference in SETTLE and SCAN and holds its adjustment afterwards.
+reference is continuous with zero velocity at phase boundaries (except SCAN, which moves at a speed
+constant between waypoints). The servo adjusts the reference in SETTLE and SCAN and holds its adjustment
+afterwards.
 """
 
 from __future__ import annotations
@@ -36,6 +38,9 @@ class TrajectoryParams:
     """Timing of the scan phases and the scan speed."""
 
     scan_speed_m_s: float = param(0.01, lo=1e-4, hi=0.1, doc="speed of the reference along the path, m/s")
+    max_rotation_rate_rad_s: float = param(
+        0.25, lo=0.01, hi=10.0,
+        doc="the reference turns no faster than this: it slows below the scan speed where the plan turns sharply, rad/s")
     approach_height_m: float = param(0.015, lo=0.0, hi=0.3, doc="hover distance before the first waypoint, m")
     approach_duration_s: float = param(1.5, lo=0.1, hi=60.0, doc="time from the start pose to the hover pose, s")
     descend_speed_m_s: float = param(0.015, lo=1e-3, hi=0.2, doc="speed of the descent to contact, m/s")
@@ -111,6 +116,7 @@ class ScanTrajectory:
         self.s_m = s_m - s_m[0]
         self.length_m = float(self.s_m[-1])
         self.params = params
+        self.scan_times_s = scan_timing(waypoints, self.s_m, params)
         self.base_T_start = se3.check_rigid(base_T_start, "start pose")
         self.hover = along_axis(waypoints[0], -params.approach_height_m)
         self.lifted = along_axis(waypoints[-1], -params.lift_height_m)
@@ -118,7 +124,7 @@ class ScanTrajectory:
             Phase.APPROACH: params.approach_duration_s,
             Phase.DESCEND: params.approach_height_m / params.descend_speed_m_s,
             Phase.SETTLE: params.settle_s,
-            Phase.SCAN: self.length_m / params.scan_speed_m_s,
+            Phase.SCAN: float(self.scan_times_s[-1]),
             Phase.LIFT: params.lift_height_m / params.lift_speed_m_s,
             Phase.RETRACT: params.retract_duration_s if retract else 0.0,
         }
@@ -145,6 +151,11 @@ class ScanTrajectory:
         """Planned pose(s) at arc length(s) ``s_m`` (clamped to the path), shape (M, 4, 4)."""
         return se3.interpolate(self.waypoints, self.s_m, s_m)
 
+    def speed_at(self, s_m: float) -> float:
+        """ds/dt of the SCAN reference at arc length ``s_m`` (that of the segment holding it), m/s."""
+        k = int(np.clip(np.searchsorted(self.s_m, s_m, side="right") - 1, 0, len(self.s_m) - 2))
+        return float((self.s_m[k + 1] - self.s_m[k]) / (self.scan_times_s[k + 1] - self.scan_times_s[k]))
+
     def reference(self, t_s: float) -> Reference:
         """The reference pose and phase at ``t_s``."""
         phases, poses, s = self.sample(np.array([t_s]))
@@ -165,7 +176,7 @@ class ScanTrajectory:
         _blend_segments(t, phases, poses, segments, self.starts, self.durations)
         sel = phases == Phase.SCAN
         if sel.any():
-            s[sel] = np.minimum(self.length_m, (t[sel] - self.starts[Phase.SCAN]) * self.params.scan_speed_m_s)
+            s[sel] = np.interp(t[sel] - self.starts[Phase.SCAN], self.scan_times_s, self.s_m)
             poses[sel] = self.path_pose(s[sel])
         return phases, poses, s
 
@@ -220,6 +231,11 @@ class MultiPassTrajectory:
             out[k == j] = self.passes[j].path_pose(s[k == j] - self.s_offsets_m[j])
         return out
 
+    def speed_at(self, s_m: float) -> float:
+        """ds/dt of the SCAN reference at arc length ``s_m`` along the passes, m/s."""
+        k = int(np.clip(np.searchsorted(self.s_offsets_m, s_m, side="right") - 1, 0, len(self.passes) - 1))
+        return self.passes[k].speed_at(s_m - self.s_offsets_m[k])
+
     def sample(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Phases (M,), base_T_ref (M, 4, 4) and arc length s (M,) at ``times_s``."""
         t = np.asarray(times_s, float)
@@ -232,6 +248,21 @@ class MultiPassTrajectory:
             phases[sel], poses[sel], s[sel] = self.passes[j].sample(t[sel] - self.t_offsets_s[j])
             s[sel] += self.s_offsets_m[j]
         return phases, poses, s
+
+
+def scan_timing(waypoints: np.ndarray, s_m: np.ndarray, params: TrajectoryParams) -> np.ndarray:
+    """When the SCAN reference reaches each waypoint, s after SCAN starts, shape (N,).
+
+    Each segment between waypoints takes its length at ``scan_speed_m_s``, or longer so that its rotation
+    (slerp, a constant rate within the segment) runs at most ``max_rotation_rate_rad_s``. Following a
+    turn of the probe about its face means swinging the arm (about 1.4 kg m^2 about the face in the scan
+    postures): at 1 rad/s that is ~0.7 J of kinetic energy, beyond the SAIP budget, so the robot would
+    lag and the energy limit would cut the spring (see :class:`acquisition.saip.SaipParams`).
+    """
+    rel = np.einsum("nji,njk->nik", waypoints[:-1, :3, :3], waypoints[1:, :3, :3])
+    angle = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+    dt = np.maximum(np.diff(s_m) / params.scan_speed_m_s, angle / params.max_rotation_rate_rad_s)
+    return np.concatenate([[0.0], np.cumsum(dt)])
 
 
 def _blend_segments(t: np.ndarray, phases: np.ndarray, poses: np.ndarray, segments: dict, starts: dict,

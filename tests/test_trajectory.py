@@ -1,5 +1,7 @@
 """Scan trajectory: phase timing, continuity, the reference speed along the path and input errors."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -136,3 +138,25 @@ def test_multi_pass_refuses_single_waypoint_passes():
     segment[-1] = 2
     with pytest.raises(TrajectoryError, match="pass 2 has a single waypoint"):
         MultiPassTrajectory(waypoints, s, segment, np.eye(4), TrajectoryParams())
+
+
+def test_scan_slows_where_the_plan_turns_faster_than_the_rotation_limit():
+    # 10 segments of 2 mm; segments 4 and 5 turn 0.1 rad each about the path-normal axis: at 10 mm/s that
+    # would be 0.5 rad/s, so the reference slows to 0.25 rad/s there (0.4 s per segment instead of 0.2 s)
+    s = np.linspace(0.0, 0.02, 11)
+    angles = np.concatenate([[0.0] * 5, [0.1, 0.2], [0.2] * 4])
+    poses = np.stack([se3.make(se3.rotation_about([1, 0, 0], a), (0.5 + x, 0.0, 0.75)) for a, x in zip(angles, s)])
+    params = TrajectoryParams(scan_speed_m_s=0.01, max_rotation_rate_rad_s=0.25)
+    traj = ScanTrajectory(poses, s, poses[0], params)
+    assert traj.durations[Phase.SCAN] == pytest.approx(8 * 0.2 + 2 * 0.4)
+    assert traj.speed_at(0.001) == pytest.approx(0.01) and traj.speed_at(0.011) == pytest.approx(0.005)
+    t = traj.starts[Phase.SCAN] + np.arange(0.0, traj.durations[Phase.SCAN], 0.01)
+    _, refs, s_ref = traj.sample(t)
+    turn = np.array([np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1, 1))
+                     for a, b in zip(refs[:-1], refs[1:])])
+    assert turn.max() / 0.01 == pytest.approx(0.25, rel=1e-6)          # turns at the limit, never faster
+    speed = np.diff(s_ref) / 0.01
+    assert speed.max() == pytest.approx(0.01) and speed.min() == pytest.approx(0.005)
+    # without the limit it is the plain scan speed
+    fast = ScanTrajectory(poses, s, poses[0], replace(params, max_rotation_rate_rad_s=10.0))
+    assert fast.durations[Phase.SCAN] == pytest.approx(2.0)
