@@ -68,6 +68,9 @@ def test_scan_round_trip_and_ground_truth(tmp_path):
     assert np.allclose(scan.ground_truth["base_T_phantom"], np.eye(4))
     assert scan.ground_truth["base_T_probe"].shape == (5, 4, 4)
     assert "base_T_phantom" not in read_scan(path).ground_truth
+    with h5py.File(path, "r") as f:   # a closed scan's datasets hold exactly the rows written
+        assert f["frames/image"].shape == (5, 145, 100) and f["control/q"].shape == (5, 7)
+        assert f["ground_truth/base_T_probe"].shape == (5, 4, 4)
 
 
 def test_unfinished_scan_reads_written_frames_and_refuses_overwrite(tmp_path):
@@ -75,9 +78,13 @@ def test_unfinished_scan_reads_written_frames_and_refuses_overwrite(tmp_path):
     w = _writer(path)
     for i in range(3):
         w.append_frame(_frame(i))
-    # a frame half-written when the process died: rows beyond n_frames are ignored
-    w._datasets["frames", "image"].resize(4, axis=0)
-    w.close(complete=False)
+    # the process dies half-way through a frame: its image is written but not counted, and the
+    # datasets extend beyond n_frames (they grow a chunk at a time); those rows are ignored
+    w._datasets["frames", "image"].write(3, np.full((1, 145, 100), 9, np.uint8))
+    w._f.flush()
+    w._f.close()
+    with h5py.File(path, "r") as f:
+        assert len(f["frames/image"]) > 3 and len(f["frames/time"]) > 3
     scan = read_scan(path)
     assert not scan.complete and scan.n_frames == 3
     with pytest.raises(store.StoreError, match="unfinished scan"):

@@ -11,6 +11,7 @@ Layout::
     /ground_truth/<name>                      simulation truth; only evaluation reads it (static, or
                                               per frame when declared as a frame field "ground_truth/<name>")
     @n_frames, @n_control  rows completely written; @complete  True once the writer closed normally
+                           (a killed writer can leave up to a chunk of unwritten rows beyond these)
 
 :class:`ScanWriter` appends frame by frame in SWMR mode and flushes after each frame, so a crash leaves
 every frame written so far readable; :func:`read_scan` reads only the rows counted as written.
@@ -24,11 +25,16 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from h5py import h5a, h5s
 
 from pipeline import se3, store
 
 KIND, VERSION = "scan", 1
 REQUIRED_FRAME_FIELDS = ("image", "base_T_probe", "time")
+# Compressed frame fields (standard HDF5 filters; level 1: 0.3 / 0.9 ms per 145 x 100 frame against 0.3 /
+# 2.0 ms at gzip's default level 4; images 1 % larger, maps 18 % smaller (the byte shuffle helps floats).
+COMPRESSION = {"image": dict(compression="gzip", compression_opts=1),
+               "confidence": dict(compression="gzip", compression_opts=1, shuffle=True)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,6 +63,39 @@ class Scan:
         return self.frames["base_T_probe"]
 
 
+class _Rows:
+    """One dataset appended row by row through HDF5's low-level calls (h5py's slicing costs ~70 us per
+    call, and a frame writes some 40 datasets). The extent grows a chunk at a time; :meth:`trim` cuts it
+    to the rows written. Rows beyond ``n_frames`` / ``n_control`` (a killed writer leaves up to a chunk of
+    them) are never read back."""
+
+    def __init__(self, dataset: h5py.Dataset):
+        self.dataset = dataset
+        self.row_shape = dataset.shape[1:]
+        self.dtype = dataset.dtype
+        self.grow = dataset.chunks[0]
+        self.capacity = dataset.shape[0]
+        self._file_space = dataset.id.get_space()
+        self._one_row = h5s.create_simple((1, *self.row_shape))
+        self._origin = (0,) * len(self.row_shape)
+
+    def write(self, start: int, values: np.ndarray) -> None:
+        """Write rows ``values`` (k, *row_shape), already C-contiguous of this dataset's dtype, at ``start``."""
+        k = len(values)
+        if start + k > self.capacity:
+            self.capacity = start + k + self.grow - (start + k) % self.grow
+            self.dataset.id.set_extent((self.capacity, *self.row_shape))
+            self._file_space = self.dataset.id.get_space()
+        self._file_space.select_hyperslab((start, *self._origin), (k, *self.row_shape))
+        memory = self._one_row if k == 1 else h5s.create_simple(values.shape)
+        self.dataset.id.write(memory, self._file_space, values)
+
+    def trim(self, rows: int) -> None:
+        if self.capacity != rows:
+            self.dataset.id.set_extent((rows, *self.row_shape))
+            self.capacity = rows
+
+
 class ScanWriter:
     """Append frames and control rows to a new ``scan.h5``.
 
@@ -70,6 +109,10 @@ class ScanWriter:
     control_fields : control-rate fields, name -> (shape of one row, dtype).
     attrs : metadata stored as root attributes (strings, numbers) or JSON (dicts/lists).
     ground_truth : static simulation truth, name -> array (e.g. ``base_T_phantom``).
+
+    Images and confidence maps are stored one frame per compressed chunk, so each frame is compressed
+    once, when it is flushed (a chunk of several frames was recompressed, and rewritten elsewhere in the
+    file, at every flush: 4x the time and 3x the file size).
     """
 
     def __init__(self, path: str | Path, image_shape: tuple[int, int], probe_T_image: np.ndarray,
@@ -98,57 +141,62 @@ class ScanWriter:
         truth = f.create_group("ground_truth")
         for name, value in (ground_truth or {}).items():
             truth[name] = np.asarray(value)
-        self._datasets = {}
+        self._datasets: dict[tuple[str, str], _Rows] = {}
         for group, fields in (("frames", specs), ("control", control_fields or {})):
             g = f.require_group(group)
             for name, (shape, dtype) in fields.items():
                 shape = tuple(shape)
-                chunk_rows = max(1, min(256, (1 << 18) // max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)))
+                compression = COMPRESSION.get(name, {}) if group == "frames" else {}
+                row_bytes = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
+                chunk_rows = 1 if compression else max(1, min(256, (1 << 18) // row_bytes))
                 where = f if name.startswith("ground_truth/") else g
-                self._datasets[group, name] = where.create_dataset(
+                self._datasets[group, name] = _Rows(where.create_dataset(
                     name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, chunks=(chunk_rows, *shape),
-                    compression="gzip" if name in ("image", "confidence") else None)
+                    **compression))
         self._n_frames = 0
         self._n_control = 0
         f.swmr_mode = True
+        self._count_attrs = {name: h5a.open(f.id, name.encode()) for name in ("n_frames", "n_control")}
 
     def append_frame(self, values: dict[str, np.ndarray]) -> None:
         """Append one frame; every declared frame field must be given. Flushed before returning."""
-        self._append("frames", self._frame_names, values, self._n_frames)
+        self._check("frames", self._frame_names, values, self._n_frames)
+        for name in self._frame_names:
+            rows = self._datasets["frames", name]
+            rows.write(self._n_frames, np.ascontiguousarray(values[name], rows.dtype).reshape(1, *rows.row_shape))
         self._n_frames += 1
-        self._f.attrs["n_frames"] = self._n_frames
+        self._set_count("n_frames", self._n_frames)
         self._f.flush()
 
     def append_control(self, values: dict[str, np.ndarray]) -> None:
         """Append one control-rate row (flushed with the next frame)."""
-        self._append("control", self._control_names, values, self._n_control)
-        self._n_control += 1
-        self._f.attrs["n_control"] = self._n_control
+        self._check("control", self._control_names, values, self._n_control)
+        self.append_control_rows({name: np.asarray(values[name])[None] for name in self._control_names})
 
     def append_control_rows(self, rows: dict[str, np.ndarray]) -> None:
-        """Append a block of control-rate rows at once, each field (k, ...) (one resize per field, so a
+        """Append a block of control-rate rows at once, each field (k, ...) (one write per field, so a
         200 Hz log costs little); flushed with the next frame."""
         missing = set(self._control_names) ^ set(rows)
         if missing:
             raise ValueError(f"{self.path}: control block: fields {sorted(missing)} missing or undeclared")
         k = len(rows[self._control_names[0]]) if self._control_names else 0
+        if k == 0:
+            return
         for name in self._control_names:
-            ds = self._datasets["control", name]
-            ds.resize(self._n_control + k, axis=0)
-            ds[self._n_control:] = rows[name]
+            column = self._datasets["control", name]
+            column.write(self._n_control, np.ascontiguousarray(rows[name], column.dtype).reshape(k, *column.row_shape))
         self._n_control += k
-        self._f.attrs["n_control"] = self._n_control
+        self._set_count("n_control", self._n_control)
 
-    def _append(self, group: str, names: tuple, values: dict, row: int) -> None:
-        missing = set(names) - set(values)
-        extra = set(values) - set(names)
-        if missing or extra:
+    def _check(self, group: str, names: tuple, values: dict, row: int) -> None:
+        if len(values) != len(names) or not all(name in values for name in names):
+            missing = set(names) - set(values)
+            extra = set(values) - set(names)
             raise ValueError(f"{self.path}: {group} row {row}: missing fields {sorted(missing)}, "
                              f"undeclared fields {sorted(extra)}")
-        for name in names:
-            ds = self._datasets[group, name]
-            ds.resize(row + 1, axis=0)
-            ds[row] = values[name]
+
+    def _set_count(self, name: str, value: int) -> None:
+        self._count_attrs[name].write(np.array(value, np.int64))
 
     def set_attrs(self, values: dict) -> None:
         """Set root attributes (e.g. why the scan stopped) while writing."""
@@ -158,6 +206,10 @@ class ScanWriter:
     def close(self, complete: bool = True) -> None:
         """Close the file; ``complete`` marks the scan finished (a crash leaves it False)."""
         if self._f.id.valid:
+            for (group, _), rows in self._datasets.items():
+                rows.trim(self._n_frames if group == "frames" else self._n_control)
+            for attr in self._count_attrs.values():
+                attr.close()
             self._f.attrs["complete"] = bool(complete)
             self._f.close()
 
