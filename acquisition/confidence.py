@@ -14,14 +14,11 @@ mode "B", sink mode "all"):
    of every other pixel is the probability that a random walk on that graph reaches the source first,
    i.e. the solution of the graph-Laplacian Dirichlet problem ``L_uu x = -L_us 1``.
 
-The Dirichlet problem is symmetric positive definite with conductances spanning five decades, so it
-is solved with conjugate gradients preconditioned by a multigrid V-cycle built for its shape: damped
-Jacobi on whole columns (each column is a tridiagonal solve, exact along the beam, where the coupling
-is strongest), coarsened by merging neighbouring columns in groups of four (the Galerkin operator of a
-graph Laplacian under aggregation is again an 8-connected graph Laplacian) down to one column, whose
-tridiagonal solve is exact. The grid layout and buffers are built once per image shape; a
-:class:`ConfidenceMapper` also keeps its last solution, so a stream of similar frames starts each solve
-from the previous map.
+The Dirichlet problem is symmetric positive definite, with conductances spanning five decades and
+a smallest eigenvalue near 1e-7 of the largest, which makes iterative solvers slow to reach 1e-3 in
+every pixel. It is therefore solved directly: the sparsity pattern depends on the image shape only, so
+:class:`acquisition.grid_cholesky.GridCholesky` orders the grid and lays out its sparse Cholesky factor
+once per shape, and each frame costs one numeric factorisation and one solve, exact to rounding.
 """
 
 from __future__ import annotations
@@ -29,14 +26,11 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from acquisition.grid_cholesky import GridCholesky
 from pipeline.errors import InputError
 
 EPS = float(np.finfo(np.float64).eps)  # the reference's guard in its min-max normalisations
 CONDUCTANCE_FLOOR = 1e-5  # added to every edge conductance by the reference (its "10e-6")
-N_FIELDS = 7  # per level: n, e, d, a (edge conductances), diag, inv_pivot, multiplier
-N_VECTORS = 4  # per level: right-hand side, solution, residual scratch, sweep scratch
-SMOOTHING_DAMPING = 0.8  # line-Jacobi damping; < 1 keeps the V-cycle positive definite
-AGGREGATE = 4  # columns merged into one per coarser level (measured: fewer, cheaper cycles than 2)
 _NJIT = dict(cache=True, nogil=True, boundscheck=False, fastmath=True)
 
 
@@ -58,7 +52,7 @@ def confidence_map(image: np.ndarray, alpha: float = 2.0, beta: float = 90.0, ga
     (H, W) float64 array in [0, 1]: 1 on the first row, 0 on the last row.
 
     Uses a module-level :class:`ConfidenceMapper` per parameter set, so repeated calls on frames of
-    one stream reuse the grid and warm-start from the previous map.
+    one size reuse its symbolic factorisation.
     """
     key = (float(alpha), float(beta), float(gamma))
     mapper = _MAPPERS.get(key)
@@ -68,48 +62,36 @@ def confidence_map(image: np.ndarray, alpha: float = 2.0, beta: float = 90.0, ga
 
 
 class ConfidenceMapper:
-    """Confidence maps of a stream of frames: keeps the grid per shape and warm-starts from the last map.
+    """Confidence maps of a stream of frames; keeps the factorisation layout of the last frame size.
 
     Parameters
     ----------
     alpha, beta, gamma : the method's parameters (see the module docstring).
-    tol : stop when the preconditioned residual norm sqrt(r' M r) falls below this (absolute; the
-        solution lies in [0, 1]); the default keeps the map within 1e-3 of the exact solve.
-    max_iterations : CG iterations at most; reaching it raises RuntimeError (never a silent map).
     """
 
-    def __init__(self, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05,
-                 tol: float = 1e-6, max_iterations: int = 500):
-        for name, value in (("alpha", alpha), ("beta", beta), ("gamma", gamma), ("tol", tol)):
-            if not np.isfinite(value) or value < 0 or (name == "tol" and value == 0):
-                raise ConfidenceInputError(f"{name} = {value} must be a finite number >= 0 (tol > 0)")
+    def __init__(self, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05):
+        for name, value in (("alpha", alpha), ("beta", beta), ("gamma", gamma)):
+            if not np.isfinite(value) or value < 0:
+                raise ConfidenceInputError(f"{name} = {value} must be a finite number >= 0")
         self.alpha, self.beta, self.gamma = float(alpha), float(beta), float(gamma)
-        self.tol = float(tol)
-        self.max_iterations = int(max_iterations)
-        self._grid: _Grid | None = None
-        self.iterations = 0  # CG iterations of the last solve
-
-    def reset(self) -> None:
-        """Forget the previous map: the next solve starts cold."""
-        if self._grid is not None:
-            self._grid.solution[:] = 0.0
+        self._cholesky: GridCholesky | None = None  # and the buffers below, for the last frame shape
+        self._conductances = self._degree = self._source = np.zeros((0, 0))
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         """The (H, W) confidence map of ``image`` (see :func:`confidence_map`)."""
-        image = _checked(image)
-        if self._grid is None or self._grid.shape != image.shape:
-            self._grid = _Grid(image.shape)
-        g = self._grid
-        g.load(image, self.alpha, self.beta, self.gamma)
-        self.iterations = _pcg(g.fields, g.vectors, g.offsets, g.widths, g.height, g.rhs, g.solution,
-                               g.residual, g.direction, g.product, g.precond, self.tol, self.max_iterations)
-        if self.iterations < 0:
-            g.solution[:] = 0.0
-            raise RuntimeError(f"confidence solve did not reach tol={self.tol} in {self.max_iterations} "
-                               f"iterations; raise max_iterations or tol")
-        out = np.clip(g.solution[:, 1:-1], 0.0, 1.0)
+        scaled = _checked(image)
+        height, width = scaled.shape
+        if self._cholesky is None or self._cholesky.shape != (height - 2, width):
+            self._cholesky = GridCholesky((height - 2, width))
+            self._conductances = np.zeros((4, height, width))
+            self._degree = np.zeros((height, width))
+            self._source = np.zeros((height - 2, width))
+        _conductances(scaled, self.alpha, self.beta, self.gamma, self._conductances, self._degree, self._source)
+        self._cholesky.factor(self._degree[1:-1], self._conductances[:, 1:-1])
+        out = np.empty((height, width))
         out[0] = 1.0
         out[-1] = 0.0
+        out[1:-1] = np.clip(self._cholesky.solve(self._source), 0.0, 1.0)
         return out
 
 
@@ -136,315 +118,73 @@ def _checked(image) -> np.ndarray:
     return (a - lo) / (a.max() - lo + EPS)
 
 
-class _Grid:
-    """Buffers of the multigrid hierarchy for one image shape.
-
-    Level l has the image's H rows and w_l columns (w_0 = W, w_{l+1} = ceil(w_l / AGGREGATE), down
-    to 1), stored row-major as (H, w_l + 2) with a zero column on each side; rows 0 and H-1 are the
-    (zero) Dirichlet rows.
-    All levels of one quantity live in one flat array at ``offsets[l]``.
-    """
-
-    def __init__(self, shape: tuple[int, int]):
-        self.shape = shape
-        self.height, width = shape
-        widths = [width]
-        while widths[-1] > 1:
-            widths.append((widths[-1] + AGGREGATE - 1) // AGGREGATE)
-        self.widths = np.array(widths, dtype=np.int64)
-        sizes = self.height * (self.widths + 2)
-        self.offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
-        total = int(self.offsets[-1])
-        self.fields = np.zeros((N_FIELDS, total))
-        self.vectors = np.zeros((N_VECTORS, total))
-        fine = (self.height, width + 2)
-        self.diffs = np.zeros((4,) + fine)
-        self.rhs, self.solution, self.residual, self.direction, self.product, self.precond = (
-            np.zeros(fine) for _ in range(6))
-
-    def load(self, scaled: np.ndarray, alpha: float, beta: float, gamma: float) -> None:
-        """Conductances of ``scaled`` (the [0, 1] image) on level 0, then the coarse levels and factors."""
-        depth = np.linspace(0.0, 1.0, self.height)
-        attenuated = scaled * (1.0 - np.exp(-alpha * depth))[:, None]
-        max_vertical, max_other = _edge_differences(attenuated, self.diffs)
-        # The reference's two min-max normalisations (the minimum is 0: its diagonal entries count).
-        s1 = 1.0 / (max(max_vertical, max_other) + EPS)
-        m2 = max(max_vertical * s1, max_other * s1 + gamma) if self.shape[1] > 1 else max_vertical * s1
-        k = -beta * s1 / (m2 + EPS)
-        np.multiply(self.diffs, k, out=self.diffs)
-        self.diffs[1:] += -beta * gamma / (m2 + EPS)
-        np.exp(self.diffs, out=self.diffs)
-        self.diffs += CONDUCTANCE_FLOOR
-        _assemble_fine(self.diffs, self.fields, self.rhs)
-        _setup(self.fields, self.offsets, self.widths, self.height)
-
-
 @numba.njit(**_NJIT)
-def _edge_differences(image, diffs):
-    """|intensity differences| of the 8-connected edges into diffs (4, H, W+2); returns the maxima.
+def _conductances(scaled, alpha, beta, gamma, conductances, degree, source):
+    """The reference's edge conductances of the (H, W) image ``scaled`` (in [0, 1]).
 
-    diffs[0, r, c]: edge (r,c)-(r-1,c) (vertical); [1]: (r,c)-(r,c-1) (horizontal); [2]: (r,c)-(r-1,c-1);
-    [3]: (r,c)-(r+1,c-1) (both diagonal), with c counted from 1 (column 0 is padding). Entries that are
-    no edge are left 0 here and masked out after the conductances are formed.
+    conductances (4, H, W): [k, r, c] joins (r, c) to (r + dr, c + dc) for (k, dr, dc) in
+    :data:`acquisition.grid_cholesky.DIRECTIONS` (vertical, horizontal, two diagonals), 0 where that
+    neighbour is off the image; degree (H, W): each pixel's summed conductance; source (H - 2, W): the
+    conductance of each unknown of the first unknown row to the source row (the right-hand side).
     """
-    h, w = image.shape
-    max_v = 0.0
-    max_o = 0.0
-    diffs[:] = 0.0
-    for r in range(1, h):
+    h, w = scaled.shape
+    conductances[:] = 0.0
+    weighted = np.empty((h, w))
+    for r in range(h):
+        attenuation = 1.0 - np.exp(-alpha * (r / (h - 1)))
         for c in range(w):
-            v = abs(image[r, c] - image[r - 1, c])
-            diffs[0, r, c + 1] = v
-            max_v = max(max_v, v)
+            weighted[r, c] = scaled[r, c] * attenuation
+    # |intensity differences| first, with the maxima of the vertical and of the other edges
+    max_vertical = 0.0
+    max_other = 0.0
     for r in range(h):
-        for c in range(1, w):
-            v = abs(image[r, c] - image[r, c - 1])
-            diffs[1, r, c + 1] = v
-            max_o = max(max_o, v)
+        for c in range(w):
             if r > 0:
-                v = abs(image[r, c] - image[r - 1, c - 1])
-                diffs[2, r, c + 1] = v
-                max_o = max(max_o, v)
-            if r < h - 1:
-                v = abs(image[r, c] - image[r + 1, c - 1])
-                diffs[3, r, c + 1] = v
-                max_o = max(max_o, v)
-    return max_v, max_o
-
-
-@numba.njit(**_NJIT)
-def _level(arr, offsets, widths, height, level):
-    """The (H, w_l + 2) view of one quantity's flat array on ``level``."""
-    return arr[offsets[level]:offsets[level + 1]].reshape(height, widths[level] + 2)
-
-
-@numba.njit(**_NJIT)
-def _assemble_fine(cond, fields, rhs):
-    """Level-0 operator from the edge conductances cond (4, H, W+2) of the full grid.
-
-    The unknowns are rows 1..H-2; their edges to the seed rows go into the diagonal (degree) and, for
-    the source row, into rhs (H, W+2).
-    """
-    h = cond.shape[1]
-    wp = cond.shape[2]
-    w = wp - 2
-    size = h * wp
-    n = fields[0, :size].reshape(h, wp)
-    e = fields[1, :size].reshape(h, wp)
-    d = fields[2, :size].reshape(h, wp)
-    a = fields[3, :size].reshape(h, wp)
-    dg = fields[4, :size].reshape(h, wp)
-    n[:] = 0.0
-    e[:] = 0.0
-    d[:] = 0.0
-    a[:] = 0.0
-    dg[:] = 0.0
-    rhs[:] = 0.0
-    # Keep only real edges of the full grid (horizontal/diagonal ones need a left neighbour, c >= 2).
+                v = abs(weighted[r, c] - weighted[r - 1, c])
+                conductances[0, r, c] = v
+                max_vertical = max(max_vertical, v)
+            if c > 0:
+                v = abs(weighted[r, c] - weighted[r, c - 1])
+                conductances[1, r, c] = v
+                max_other = max(max_other, v)
+                if r > 0:
+                    v = abs(weighted[r, c] - weighted[r - 1, c - 1])
+                    conductances[2, r, c] = v
+                    max_other = max(max_other, v)
+                if r < h - 1:
+                    v = abs(weighted[r, c] - weighted[r + 1, c - 1])
+                    conductances[3, r, c] = v
+                    max_other = max(max_other, v)
+    # The reference's two min-max normalisations (the minimum is 0: its diagonal entries count), the
+    # horizontal penalty gamma on the non-vertical edges, then exp(-beta g) + the floor.
+    s1 = 1.0 / (max(max_vertical, max_other) + EPS)
+    m2 = max(max_vertical * s1, max_other * s1 + gamma) if w > 1 else max_vertical * s1
+    slope = -beta * s1 / (m2 + EPS)
+    penalty = -beta * gamma / (m2 + EPS)
+    degree[:] = 0.0
     for r in range(h):
-        cond[0, r, 0] = 0.0
-        cond[0, r, wp - 1] = 0.0
-        for k in range(1, 4):
-            cond[k, r, 0] = 0.0
-            cond[k, r, 1] = 0.0
-            cond[k, r, wp - 1] = 0.0
-    for c in range(wp):
-        cond[0, 0, c] = 0.0
-        cond[2, 0, c] = 0.0
-        cond[3, h - 1, c] = 0.0
-    for r in range(1, h - 1):
-        for c in range(1, w + 1):
-            dg[r, c] = (cond[0, r, c] + cond[0, r + 1, c] + cond[1, r, c] + cond[1, r, c + 1]
-                        + cond[2, r, c] + cond[2, r + 1, c + 1] + cond[3, r, c] + cond[3, r - 1, c + 1])
-            e[r, c] = cond[1, r, c]
-            if r >= 2:
-                n[r, c] = cond[0, r, c]
-                d[r, c] = cond[2, r, c]
-            if r <= h - 3:
-                a[r, c] = cond[3, r, c]
-    for c in range(1, w + 1):
-        rhs[1, c] = cond[0, 1, c] + cond[2, 1, c] + cond[3, 0, c + 1]
-
-
-@numba.njit(**_NJIT)
-def _setup(fields, offsets, widths, height):
-    """Coarse operators by column aggregation (Galerkin) and the column factorisations."""
-    for lv in range(len(widths)):
-        if lv > 0:
-            _coarsen(fields, offsets, widths, height, lv - 1)
-        n = _level(fields[0], offsets, widths, height, lv)
-        dg = _level(fields[4], offsets, widths, height, lv)
-        inv = _level(fields[5], offsets, widths, height, lv)
-        mul = _level(fields[6], offsets, widths, height, lv)
-        wp = widths[lv] + 2
-        for c in range(1, wp - 1):
-            inv[1, c] = 1.0 / dg[1, c]
-        for r in range(2, height - 1):
-            for c in range(1, wp - 1):
-                m = n[r, c] * inv[r - 1, c]
-                mul[r, c] = m
-                inv[r, c] = 1.0 / (dg[r, c] - n[r, c] * m)
-
-
-@numba.njit(**_NJIT)
-def _coarsen(fields, offsets, widths, height, lv):
-    """Level lv+1 = P' A_lv P, P merging the AGGREGATE columns (k-1) AGGREGATE + 1 ... of level lv into k.
-
-    Under aggregation a graph Laplacian stays one: the coarse conductance between two aggregates is the
-    sum of the fine ones joining them, and the coarse diagonal is the fine diagonals' sum less twice the
-    conductances inside the aggregate.
-    """
-    fn = _level(fields[0], offsets, widths, height, lv)
-    fe = _level(fields[1], offsets, widths, height, lv)
-    fd = _level(fields[2], offsets, widths, height, lv)
-    fa = _level(fields[3], offsets, widths, height, lv)
-    fdg = _level(fields[4], offsets, widths, height, lv)
-    cn = _level(fields[0], offsets, widths, height, lv + 1)
-    ce = _level(fields[1], offsets, widths, height, lv + 1)
-    cd = _level(fields[2], offsets, widths, height, lv + 1)
-    ca = _level(fields[3], offsets, widths, height, lv + 1)
-    cdg = _level(fields[4], offsets, widths, height, lv + 1)
-    for r in range(height):
-        for k in range(1, widths[lv + 1] + 1):
-            first = (k - 1) * AGGREGATE + 1
-            north = fn[r, first]
-            diag = fdg[r, first]
-            for c in range(first + 1, min(first + AGGREGATE, widths[lv] + 1)):
-                # edges inside the aggregate: vertical ones (and the two diagonals) join rows r-1 and r
-                north += fn[r, c] + fd[r, c] + (fa[r - 1, c] if r > 0 else 0.0)
-                diag += fdg[r, c] - 2.0 * fe[r, c]
-            cn[r, k] = north
-            cdg[r, k] = diag
-            ce[r, k] = fe[r, first]  # the edges into the aggregate on the left are those of its first column
-            cd[r, k] = fd[r, first]
-            ca[r, k] = fa[r, first]
-
-
-@numba.njit(**_NJIT)
-def _matvec(fields, offsets, widths, height, lv, x, y):
-    """y = A_lv x on the unknown rows (x, y: (H, w+2) with zero padding)."""
-    n = _level(fields[0], offsets, widths, height, lv)
-    e = _level(fields[1], offsets, widths, height, lv)
-    d = _level(fields[2], offsets, widths, height, lv)
-    a = _level(fields[3], offsets, widths, height, lv)
-    dg = _level(fields[4], offsets, widths, height, lv)
-    wp = widths[lv] + 2
-    for r in range(1, height - 1):
-        for c in range(1, wp - 1):
-            y[r, c] = (dg[r, c] * x[r, c] - n[r, c] * x[r - 1, c] - n[r + 1, c] * x[r + 1, c]
-                       - e[r, c] * x[r, c - 1] - e[r, c + 1] * x[r, c + 1]
-                       - d[r, c] * x[r - 1, c - 1] - d[r + 1, c + 1] * x[r + 1, c + 1]
-                       - a[r, c] * x[r + 1, c - 1] - a[r - 1, c + 1] * x[r - 1, c + 1])
-
-
-@numba.njit(**_NJIT)
-def _smooth(fields, offsets, widths, height, lv, b, x, t, from_zero, omega):
-    """One damped line-Jacobi sweep on level lv: x += omega (M^-1 (b - (A - M) x) - x).
-
-    M holds the columns' tridiagonal blocks (exact along the beam); every column is solved at once, so
-    the loops over columns are contiguous and vectorise. ``from_zero``: x is 0 (no coupling to add).
-    """
-    n = _level(fields[0], offsets, widths, height, lv)
-    e = _level(fields[1], offsets, widths, height, lv)
-    d = _level(fields[2], offsets, widths, height, lv)
-    a = _level(fields[3], offsets, widths, height, lv)
-    inv = _level(fields[5], offsets, widths, height, lv)
-    mul = _level(fields[6], offsets, widths, height, lv)
-    wp = widths[lv] + 2
-    for r in range(1, height - 1):  # forward elimination (mul is 0 on row 1, t is 0 on row 0)
-        if from_zero:
-            for c in range(1, wp - 1):
-                t[r, c] = b[r, c] + mul[r, c] * t[r - 1, c]
-        else:
-            for c in range(1, wp - 1):
-                t[r, c] = (b[r, c] + e[r, c] * x[r, c - 1] + e[r, c + 1] * x[r, c + 1]
-                           + d[r, c] * x[r - 1, c - 1] + d[r + 1, c + 1] * x[r + 1, c + 1]
-                           + a[r, c] * x[r + 1, c - 1] + a[r - 1, c + 1] * x[r - 1, c + 1]
-                           + mul[r, c] * t[r - 1, c])
-    last = height - 2
-    for c in range(1, wp - 1):
-        t[last, c] *= inv[last, c]
-        x[last, c] += omega * (t[last, c] - x[last, c])
-    for r in range(height - 3, 0, -1):  # back substitution in place, then the damped update
-        for c in range(1, wp - 1):
-            t[r, c] = (t[r, c] + n[r + 1, c] * t[r + 1, c]) * inv[r, c]
-            x[r, c] += omega * (t[r, c] - x[r, c])
-
-
-@numba.njit(**_NJIT)
-def _vcycle(fields, vectors, offsets, widths, height, r0, z0):
-    """z0 = B r0, B one symmetric V-cycle: damped line Jacobi before and after the coarse correction,
-    column aggregation, an exact column solve on the one-column level."""
-    nlev = len(widths)
-    b = _level(vectors[0], offsets, widths, height, 0)
-    b[:] = r0
-    for lv in range(nlev - 1):
-        b = _level(vectors[0], offsets, widths, height, lv)
-        x = _level(vectors[1], offsets, widths, height, lv)
-        res = _level(vectors[2], offsets, widths, height, lv)
-        t = _level(vectors[3], offsets, widths, height, lv)
-        x[:] = 0.0
-        _smooth(fields, offsets, widths, height, lv, b, x, t, True, SMOOTHING_DAMPING)
-        _matvec(fields, offsets, widths, height, lv, x, res)
-        bc = _level(vectors[0], offsets, widths, height, lv + 1)
-        bc[:] = 0.0
-        for r in range(1, height - 1):
-            for c in range(1, widths[lv] + 1):
-                bc[r, (c - 1) // AGGREGATE + 1] += b[r, c] - res[r, c]
-    last = nlev - 1
-    x = _level(vectors[1], offsets, widths, height, last)
-    x[:] = 0.0
-    _smooth(fields, offsets, widths, height, last, _level(vectors[0], offsets, widths, height, last), x,
-            _level(vectors[3], offsets, widths, height, last), True, 1.0)
-    for lv in range(nlev - 2, -1, -1):
-        b = _level(vectors[0], offsets, widths, height, lv)
-        x = _level(vectors[1], offsets, widths, height, lv)
-        t = _level(vectors[3], offsets, widths, height, lv)
-        xc = _level(vectors[1], offsets, widths, height, lv + 1)
-        for r in range(1, height - 1):
-            for c in range(1, widths[lv] + 1):
-                x[r, c] += xc[r, (c - 1) // AGGREGATE + 1]
-        _smooth(fields, offsets, widths, height, lv, b, x, t, False, SMOOTHING_DAMPING)
-    z0[:] = _level(vectors[1], offsets, widths, height, 0)
-
-
-@numba.njit(**_NJIT)
-def _dot(u, v):
-    s = 0.0
-    for r in range(u.shape[0]):
-        for c in range(u.shape[1]):
-            s += u[r, c] * v[r, c]
-    return s
-
-
-@numba.njit(**_NJIT)
-def _pcg(fields, vectors, offsets, widths, height, b, x, r, p, q, z, tol, max_iterations):
-    """Solve A_0 x = b by preconditioned CG from the x given; returns the iterations, -1 if not converged."""
-    rows, cols = x.shape
-    _matvec(fields, offsets, widths, height, 0, x, q)
-    r[:] = 0.0
-    for i in range(1, rows - 1):
-        for c in range(1, cols - 1):
-            r[i, c] = b[i, c] - q[i, c]
-    _vcycle(fields, vectors, offsets, widths, height, r, z)
-    p[:] = z
-    rz = _dot(r, z)
-    for it in range(max_iterations + 1):
-        if np.sqrt(abs(rz)) <= tol:
-            return it
-        if it == max_iterations:
-            break
-        _matvec(fields, offsets, widths, height, 0, p, q)
-        step = rz / _dot(p, q)
-        for i in range(rows):
-            for c in range(cols):
-                x[i, c] += step * p[i, c]
-                r[i, c] -= step * q[i, c]
-        _vcycle(fields, vectors, offsets, widths, height, r, z)
-        rz_new = _dot(r, z)
-        beta = rz_new / rz
-        for i in range(rows):
-            for c in range(cols):
-                p[i, c] = z[i, c] + beta * p[i, c]
-        rz = rz_new
-    return -1
+        for c in range(w):
+            if r > 0:
+                g = np.exp(slope * conductances[0, r, c]) + CONDUCTANCE_FLOOR
+                conductances[0, r, c] = g
+                degree[r, c] += g
+                degree[r - 1, c] += g
+            if c > 0:
+                g = np.exp(slope * conductances[1, r, c] + penalty) + CONDUCTANCE_FLOOR
+                conductances[1, r, c] = g
+                degree[r, c] += g
+                degree[r, c - 1] += g
+                if r > 0:
+                    g = np.exp(slope * conductances[2, r, c] + penalty) + CONDUCTANCE_FLOOR
+                    conductances[2, r, c] = g
+                    degree[r, c] += g
+                    degree[r - 1, c - 1] += g
+                if r < h - 1:
+                    g = np.exp(slope * conductances[3, r, c] + penalty) + CONDUCTANCE_FLOOR
+                    conductances[3, r, c] = g
+                    degree[r, c] += g
+                    degree[r + 1, c - 1] += g
+    for c in range(w):
+        source[0, c] = conductances[0, 1, c] + conductances[2, 1, c]
+        if c + 1 < w:
+            source[0, c] += conductances[3, 0, c + 1]

@@ -56,6 +56,29 @@ def monai_map():
     return reference
 
 
+@pytest.fixture(scope="module")
+def simulated_sequence():
+    """Simulator frames along the paper phantom, the probe sliding and tilting off the skin (the
+    benchmark's sequence): full contact first, then partial contact, then mostly air."""
+    from pipeline.benchmarks.confidence import scan_frames
+    return scan_frames(SHAPE, 24)
+
+
+@pytest.mark.parametrize("index, contact", [(0, "full"), (8, "partial"), (16, "partial"), (23, "mostly air")])
+def test_agrees_with_monai_on_simulated_frames(monai_map, simulated_sequence, index, contact):
+    image = simulated_sequence[index]
+    coupled = (image[60:] > 20).mean(axis=0) > 0.5  # columns whose deep half shows tissue speckle
+    assert {"full": coupled.all(), "partial": 0.05 < coupled.mean() < 0.95,
+            "mostly air": coupled.mean() < 0.2}[contact]
+    assert np.abs(confidence_map(image) - monai_map(image)).max() < 1e-6
+
+
+def test_agrees_with_monai_on_a_large_simulated_frame(monai_map):
+    from pipeline.benchmarks.confidence import scan_frames
+    image = scan_frames((256, 192), 9)[8]  # partial contact at another size and aspect
+    assert np.abs(confidence_map(image) - monai_map(image)).max() < 1e-6
+
+
 FRAMES = {
     "speckle": dict(seed=1),
     "cyst": dict(seed=2, cyst=True),
@@ -70,7 +93,7 @@ def test_agrees_with_monai_within_1e3(monai_map, name):
     image = frame(**FRAMES[name])
     ours = ConfidenceMapper()(image)
     assert ours.shape == image.shape
-    assert np.abs(ours - monai_map(image)).max() < 1e-3
+    assert np.abs(ours - monai_map(image)).max() < 1e-6  # a direct solve: the target 1e-3 with margin
 
 
 def test_agrees_with_monai_on_float_images_and_other_sizes(monai_map):
@@ -123,14 +146,6 @@ def test_confidence_falls_under_a_shadowing_reflector():
     assert conf[60:120, 60:70].mean() < conf[60:120, 15:25].mean() - 0.2
 
 
-def test_warm_start_equals_cold_start():
-    warm, cold = ConfidenceMapper(), ConfidenceMapper()
-    sequence = [frame(11, shift=k, air_columns=10 + k, shadow=True) for k in range(4)]
-    for image in sequence:
-        cold.reset()
-        assert np.abs(warm(image) - cold(image)).max() < 3e-4
-
-
 def test_mapper_follows_a_change_of_frame_size(monai_map):
     mapper = ConfidenceMapper()
     for shape in (SHAPE, (64, 48), SHAPE):
@@ -158,9 +173,3 @@ def test_bad_parameters_are_refused():
         ConfidenceMapper(beta=float("nan"))
     with pytest.raises(ConfidenceInputError, match="gamma"):
         ConfidenceMapper(gamma=-1.0)
-
-
-def test_an_unconverged_solve_raises_instead_of_returning_a_map():
-    mapper = ConfidenceMapper(max_iterations=2)
-    with pytest.raises(RuntimeError, match="did not reach"):
-        mapper(frame(13, air_columns=30, shadow=True))

@@ -1,13 +1,13 @@
 """``rbus bench confidence``: confidence maps per frame, the project's solver against a direct solve.
 
-The project's :class:`acquisition.confidence.ConfidenceMapper` (multigrid-preconditioned CG, grid cached
-per shape, warm-started from the previous frame) against MONAI's ``UltrasoundConfidenceMap`` (mode "B",
-sink mode "all": the same system assembled and solved with ``scipy.sparse.linalg.spsolve``), in the
-same process, on one core. Frames: the simulator (:mod:`acquisition.ultrasound`) imaging the paper
+The project's :class:`acquisition.confidence.ConfidenceMapper` (sparse Cholesky on a nested-dissection
+layout computed once per shape, :mod:`acquisition.grid_cholesky`) against MONAI's
+``UltrasoundConfidenceMap`` (mode "B", sink mode "all": the same system assembled and solved with
+``scipy.sparse.linalg.spsolve``), in the same process, on one core. Frames: the simulator (:mod:`acquisition.ultrasound`) imaging the paper
 phantom while the probe slides 0.4 mm per frame (10 mm/s at the paper's 24 Hz) and tilts off the skin,
 so the sequence runs from full to partial contact. Reported at 145 x 100 (the paper's size) and 512 x 512:
-the warm-started per-frame median over the sequence, the cold start (no previous map), the baseline,
-their ratios and the largest difference of any map from the baseline's.
+the per-frame median over the sequence, the one-off layout of a new shape, the baseline, their ratio
+and the largest difference of any map from the baseline's.
 """
 
 from __future__ import annotations
@@ -57,36 +57,28 @@ def _measure(frames: list[np.ndarray], repeat: int, baseline_repeat: int) -> dic
     from monai.data.ultrasound_confidence_map import UltrasoundConfidenceMap
     reference = UltrasoundConfidenceMap(alpha=2.0, beta=90.0, gamma=0.05, mode="B", sink_mode="all")
     mapper = ConfidenceMapper()
-    mapper(frames[0])  # compiles (or loads the numba cache) and sizes the grid
-    mapper.reset()
-    warm, iterations, maps = [], [], []
-    for _ in range(repeat):  # the whole sequence, each frame warm-started from the one before
-        mapper.reset()
+    mapper(frames[0])  # compiles (or loads the numba cache)
+    t0 = time.perf_counter()
+    ConfidenceMapper()(frames[0])  # a new mapper lays out the factorisation for the shape first
+    first_s = time.perf_counter() - t0
+    times, maps = [], []
+    for _ in range(repeat):
         for frame in frames:
             t0 = time.perf_counter()
             maps.append(mapper(frame))
-            warm.append(time.perf_counter() - t0)
-            iterations.append(mapper.iterations)
-
-    def cold() -> None:
-        mapper.reset()
-        mapper(frames[len(frames) // 2])
-
-    cold_s = median_seconds(cold, repeat=max(3, repeat * 3))
+            times.append(time.perf_counter() - t0)
     references = [reference(frame) for frame in frames]
     diff = max(float(np.abs(m - references[i % len(frames)]).max()) for i, m in enumerate(maps))
     baseline_s = median_seconds(lambda: reference(frames[len(frames) // 2]), repeat=baseline_repeat, warmup=0)
-    warm_s = statistics.median(warm)
+    median_s = statistics.median(times)
     return {
         "shape": list(frames[0].shape),
         "frames": len(frames),
-        "median_ms": round(warm_s * 1e3, 3),
-        "cold_median_ms": round(cold_s * 1e3, 3),
+        "median_ms": round(median_s * 1e3, 3),
+        "first_frame_ms": round(first_s * 1e3, 3),
         "baseline_median_ms": round(baseline_s * 1e3, 3),
-        "speedup": round(baseline_s / warm_s, 1),
-        "cold_speedup": round(baseline_s / cold_s, 1),
+        "speedup": round(baseline_s / median_s, 1),
         "max_abs_diff": float(f"{diff:.3g}"),
-        "median_iterations": statistics.median(iterations),
     }
 
 
@@ -100,7 +92,7 @@ def run(repeat: int | None = None, quick: bool = False) -> dict:
     note(f"512 x 512: {large['median_ms']} ms per frame, baseline {large['baseline_median_ms']} ms")
     return {
         "what": "confidence map (Karamalis 2012, alpha 2, beta 90, gamma 0.05) per frame of a simulated "
-                "scan sequence; warm start from the previous frame",
+                "scan sequence (full to partial contact)",
         "baseline": "MONAI UltrasoundConfidenceMap mode B, sink all (scipy spsolve of the same system)",
         **{k: v for k, v in small.items()},
         "512x512": large,

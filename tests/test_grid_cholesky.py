@@ -1,0 +1,79 @@
+"""The grid Cholesky factorisation against SciPy's sparse LU solve of the same 9-point matrices, on grid
+shapes from a single unknown to rectangles larger than several dissection levels, with conductances
+spanning five decades like the confidence maps' graphs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from acquisition.grid_cholesky import DIRECTIONS, GridCholesky, NotPositiveDefiniteError
+
+
+def sparse_matrix(diagonal: np.ndarray, conductances: np.ndarray) -> sp.csc_matrix:
+    """The matrix GridCholesky.factor describes, built entry by entry from its documented convention."""
+    h, w = diagonal.shape
+    rows, cols, values = [], [], []
+    for k, dr, dc in DIRECTIONS:
+        for r in range(h):
+            for c in range(w):
+                if 0 <= r + dr < h and 0 <= c + dc < w:
+                    a, b = r * w + c, (r + dr) * w + c + dc
+                    rows += [a, b]
+                    cols += [b, a]
+                    values += [-conductances[k, r, c]] * 2
+    n = h * w
+    return (sp.coo_matrix((values, (rows, cols)), shape=(n, n)) + sp.diags(diagonal.ravel())).tocsc()
+
+
+def laplacian_system(shape, rng, grounding=1e-3):
+    """A random graph Laplacian with log-uniform conductances in [1e-5, 1], plus a small grounding."""
+    conductances = 10.0 ** rng.uniform(-5, 0, (4,) + shape)
+    without_diagonal = sparse_matrix(np.zeros(shape), conductances)
+    degree = -np.asarray(without_diagonal.sum(axis=1)).reshape(shape)
+    return degree + grounding * rng.random(shape) + 1e-9, conductances
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 70), (45, 1), (3, 12), (7, 9), (20, 31), (64, 17)])
+def test_solves_like_scipy(shape):
+    rng = np.random.default_rng(sum(shape))
+    diagonal, conductances = laplacian_system(shape, rng)
+    cholesky = GridCholesky(shape)
+    cholesky.factor(diagonal, conductances)
+    rhs = rng.standard_normal(shape)
+    expected = sla.spsolve(sparse_matrix(diagonal, conductances), rhs.ravel()).reshape(shape)
+    x = cholesky.solve(rhs)
+    assert x.shape == shape
+    assert np.abs(x - expected).max() <= 1e-9 * np.abs(expected).max()
+    assert np.allclose(cholesky.solve(rhs.ravel()), expected.ravel(), rtol=0, atol=1e-9 * np.abs(expected).max())
+
+
+def test_refactoring_the_same_layout_gives_each_matrix_its_own_solution():
+    shape = (48, 36)
+    rng = np.random.default_rng(5)
+    cholesky = GridCholesky(shape)
+    rhs = rng.standard_normal(shape)
+    for _ in range(3):
+        diagonal, conductances = laplacian_system(shape, rng)
+        cholesky.factor(diagonal, conductances)
+        expected = sla.spsolve(sparse_matrix(diagonal, conductances), rhs.ravel()).reshape(shape)
+        assert np.abs(cholesky.solve(rhs) - expected).max() <= 1e-9 * np.abs(expected).max()
+
+
+def test_an_indefinite_matrix_is_refused():
+    shape = (30, 30)
+    rng = np.random.default_rng(1)
+    diagonal, conductances = laplacian_system(shape, rng, grounding=0.0)
+    diagonal[17, 11] -= 1.0  # a negative eigenvalue
+    cholesky = GridCholesky(shape)
+    with pytest.raises(NotPositiveDefiniteError, match="not positive definite"):
+        cholesky.factor(diagonal, conductances)
+    with pytest.raises(RuntimeError, match="factor"):
+        cholesky.solve(np.ones(shape))
+
+
+def test_an_empty_grid_is_refused():
+    with pytest.raises(ValueError, match="at least one row"):
+        GridCholesky((0, 5))
