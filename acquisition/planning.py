@@ -1,18 +1,24 @@
 """Patient-specific path planning (paper II.B): a predefined path in a plane, cast onto the skin.
 
-A line, an Archimedean spiral or a raster (parallel lines, for covering a breast) is laid out in a
+A line, an Archimedean spiral, a raster (parallel lines) or radial passes (diameters through the
+centre at evenly spaced angles: on a hanging breast, meridians over the tip from the chest wall on one
+side to the other, which cover the breast with the probe array held horizontal) is laid out in a
 plane perpendicular to the ray direction (default +z of the surface frame: upwards from below, as the
 robot scans a prone patient from underneath). Rays cast along that direction meet the surface; the
 hits are the probe positions. Orientation per the paper:
 
 - z: the normal of the intersected triangle, from its vertices, pointing into the tissue;
 - x = z × (unit vector to the next waypoint), normalised; y = z × x (right-handed);
-- the last waypoint of a pass keeps the previous direction.
+- the last waypoint of a pass keeps the previous direction;
+- with ``continuous_roll``, a pass whose x would point against the previous pass's last x takes
+  x = -(z × t), y = z × x instead (the image is mirrored; the wrist does not turn half a turn, which
+  boustrophedon passes otherwise ask for at every transit).
 
 Waypoints are spaced evenly in arc length along the surface (``waypoint_spacing_m``). A raster is a
 set of separate passes run boustrophedon (alternate passes reversed, so each starts near where the
 last ended); every waypoint carries the index of its pass (``segment``), and the scan moves between
-passes off the skin. Everything here is in the phantom (surface) frame, metres.
+passes off the skin. Waypoints where the skin tilts more than ``max_tilt_deg`` from the ray direction
+are dropped (the pass ends there, or splits into two); how many is reported. Everything here is in the phantom (surface) frame, metres.
 
 The paper's four path variants come from one plan (:func:`apply_variant`):
 1. as planned; 2. orientation held constant; 3. height along the ray held constant;
@@ -33,7 +39,7 @@ from acquisition.raycast import RayHits, SurfaceRaycaster
 from pipeline.errors import InputError
 from pipeline.params import param
 
-PATH_KINDS = ("line", "spiral", "raster")
+PATH_KINDS = ("line", "spiral", "raster", "radial")
 VARIANTS = {1: "as planned", 2: "orientation constant", 3: "height along the ray constant",
             4: "only in-plane position from the plan"}
 
@@ -64,12 +70,23 @@ class PlanParams:
     width_m: float | None = param(None, lo=0.0, hi=10.0, doc="raster extent across the passes, m; unset: extent")
     radius_m: float | None = param(None, lo=1e-3, hi=10.0, doc="spiral outer radius, m; unset: fits the extent")
     turns: float = param(3.0, lo=0.25, hi=100.0, doc="spiral turns")
+    radial_passes: int = param(4, lo=1, hi=64, doc="radial: number of diameters through the centre, "
+                                                   "evenly spaced over 180 deg from direction_deg")
     line_spacing_m: float = param(0.01, lo=1e-4, hi=1.0, doc="raster distance between passes, m")
     margin_m: float = param(0.005, lo=0.0, hi=1.0, doc="inset from the extent's edge for unset lengths, m")
     waypoint_spacing_m: float = param(0.002, lo=1e-5, hi=0.1, doc="arc length between waypoints, m")
     ray_direction: tuple[float, float, float] = param((0.0, 0.0, 1.0), lo=-1.0, hi=1.0,
                                                       doc="ray direction in the surface frame (normalised)")
     drop_misses: bool = param(False, doc="drop rays that miss the surface instead of failing")
+    drop_unreachable: bool = param(False, doc="drop waypoints the robot cannot reach (checked on the robot model "
+                                              "as the scan checks them, servo bound included) instead of failing "
+                                              "at the scan")
+    continuous_roll: bool = param(False, doc="flip x and y (x = -(z × t), the image mirrored) on a pass whose first "
+                                             "x axis points against the previous pass's last, so the transit "
+                                             "between passes turns the probe less than 90 deg about its axis")
+    max_tilt_deg: float = param(90.0, lo=0.0, hi=90.0,
+                                doc="drop waypoints whose surface normal tilts more than this from the ray "
+                                    "direction, deg (90: keep all)")
     variant: int = param(1, lo=1, hi=4, doc="paper path variant: 1 planned, 2 constant orientation, "
                                             "3 constant height, 4 both")
 
@@ -93,6 +110,7 @@ class PlannedPath:
         the rays start (phantom frame), the paper's Fig. 2 "projected trajectory".
     predefined_pass : (M,) int pass index of each predefined vertex.
     rays_missed : number of sample rays that missed the surface (dropped).
+    tilt_dropped : number of evenly spaced waypoints dropped for tilting more than ``max_tilt_deg``.
     """
 
     phantom_T_probe: np.ndarray
@@ -102,6 +120,7 @@ class PlannedPath:
     predefined_m: np.ndarray
     predefined_pass: np.ndarray
     rays_missed: int
+    tilt_dropped: int = 0
 
     def __len__(self) -> int:
         return len(self.s)
@@ -139,7 +158,8 @@ def plan_path(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams,
 
     poses, s, segment, triangle = [], [], [], []
     missed: list[np.ndarray] = []
-    s_end, n_rays = 0.0, 0
+    s_end, n_rays, tilt_dropped = 0.0, 0, 0
+    cos_max_tilt = np.cos(np.deg2rad(params.max_tilt_deg))
     for planned in passes:
         uv, hits = _dense_surface_samples(_resample_polyline(planned, dense_step), cast, dense_step)
         n_rays += len(uv)
@@ -151,10 +171,15 @@ def plan_path(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams,
             even = cast(uv_even)
             missed.append(uv_even[~even.hit])
             _check_entering(even, R[:, 2], params)
-            for sub in _hit_runs(even.hit):
+            steep = even.hit & (even.normal_in @ R[:, 2] < cos_max_tilt - 1e-12)
+            tilt_dropped += int(steep.sum())
+            for sub in _hit_runs(even.hit & ~steep):
                 if len(sub) < 2:
                     continue
-                poses.append(_oriented_poses(even.points_m[sub], even.normal_in[sub]))
+                pose = _oriented_poses(even.points_m[sub], even.normal_in[sub])
+                if params.continuous_roll and poses and pose[0, :3, 0] @ poses[-1][-1, :3, 0] < 0:
+                    pose[:, :3, :2] *= -1      # x = -(z × t): the probe does not turn half a turn between passes
+                poses.append(pose)
                 s.append(s_end + s_even[sub] - s_even[sub[0]])
                 s_end = s[-1][-1]
                 segment.append(np.full(len(sub), len(segment), dtype=np.int64))
@@ -164,12 +189,13 @@ def plan_path(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams,
         raise PlanError(_miss_message(to_phantom(missed_uv), n_rays, params))
     if not poses:
         raise PlanError(f"no waypoints: the {params.path} path does not meet the surface in two consecutive "
-                        f"points; check ray_direction {params.ray_direction} and the path's centre and size")
+                        f"points (tilted at most {params.max_tilt_deg} deg); check ray_direction "
+                        f"{params.ray_direction}, the path's centre and size, and plan.max_tilt_deg")
     return PlannedPath(phantom_T_probe=np.concatenate(poses), s=np.concatenate(s),
                        segment=np.concatenate(segment), triangle=np.concatenate(triangle),
                        predefined_m=to_phantom(np.concatenate(passes)),
                        predefined_pass=np.repeat(np.arange(len(passes)), [len(p) for p in passes]),
-                       rays_missed=len(missed_uv))
+                       rays_missed=len(missed_uv), tilt_dropped=tilt_dropped)
 
 
 def apply_variant(phantom_T_probe: np.ndarray, variant: int, ray_direction: np.ndarray) -> np.ndarray:
@@ -196,12 +222,15 @@ def _planned_passes(uv_vertices: np.ndarray, params: PlanParams) -> list[np.ndar
     lo, hi = uv_vertices.min(axis=0), uv_vertices.max(axis=0)
     centre = np.asarray(params.centre_m, float) if params.centre_m is not None else 0.5 * (lo + hi)
     margin = params.margin_m
-    if params.path == "spiral":
+    if params.path in ("spiral", "radial"):
         half = np.minimum(centre - lo, hi - centre).min()
         radius = params.radius_m if params.radius_m is not None else half - margin
         if radius <= 0:
-            raise PlanError(f"spiral radius {radius * 1e3:.1f} mm: the centre is outside the surface's extent "
-                            f"or the margin is larger than it; set plan.radius_m or plan.centre_m")
+            raise PlanError(f"{params.path} radius {radius * 1e3:.1f} mm: the centre is outside the surface's "
+                            f"extent or the margin is larger than it; set plan.radius_m or plan.centre_m")
+    if params.path == "radial":
+        return _radial_passes(centre, radius, params)
+    if params.path == "spiral":
         theta = np.linspace(0.0, 2 * np.pi * params.turns, max(64, int(2000 * params.turns)))
         r = radius * theta / theta[-1]
         return [centre + np.column_stack([r * np.cos(theta), r * np.sin(theta)])]
@@ -230,6 +259,20 @@ def _planned_passes(uv_vertices: np.ndarray, params: PlanParams) -> list[np.ndar
     for k, offset in enumerate(offsets):
         ends = a_range if k % 2 == 0 else a_range[::-1]
         passes.append(centre + np.outer(ends, along) + offset * across)
+    return passes
+
+
+def _radial_passes(centre: np.ndarray, radius: float, params: PlanParams) -> list[np.ndarray]:
+    """Diameters of length 2 ``radius`` through ``centre`` at ``radial_passes`` angles evenly spaced over
+    180 deg from ``direction_deg`` (default 0); each (2, 2) starts at the end nearer the previous one's end."""
+    first = np.deg2rad(params.direction_deg or 0.0)
+    passes: list[np.ndarray] = []
+    for angle in first + np.pi * np.arange(params.radial_passes) / params.radial_passes:
+        end = radius * np.array([np.cos(angle), np.sin(angle)])
+        ends = np.array([centre - end, centre + end])
+        if passes and np.linalg.norm(ends[1] - passes[-1][-1]) < np.linalg.norm(ends[0] - passes[-1][-1]):
+            ends = ends[::-1]
+        passes.append(ends)
     return passes
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from acquisition.robot_model import HOME_Q
 from pipeline.errors import InputError
 from pipeline.params import param
 
@@ -91,26 +92,59 @@ def check_path(model: pin.Model, data: pin.Data, frame_id: int, waypoints: np.nd
     solutions = []
     q = np.asarray(q_start, float)
     for i, base_T_probe in enumerate(waypoints):
-        for offset in params.check_offsets_m:
-            target = base_T_probe.copy()
-            target[:3, 3] += offset * base_T_probe[:3, 2]
-            result = solve_ik(model, data, frame_id, target, q, params)
-            if not result.converged:
-                where = (f"waypoint {i} (s = {s_m[i] * 1e3:.1f} mm, position "
-                         f"{np.array2string(target[:3, 3], precision=3)} m"
-                         + (f", moved {offset * 1e3:+.1f} mm along the probe axis" if offset else "") + ")")
-                free = solve_ik(model, data, frame_id, target, q, params, respect_limits=False)
-                near = _near_limit(model, result.q, params.limit_margin_rad) if free.converged else None
-                reason = (f"it needs joint {near} past its limit" if near else
-                          f"it is out of the robot's reach (residual {result.position_error_m * 1e3:.1f} mm, "
-                          f"{np.rad2deg(result.rotation_error_rad):.1f} deg)")
-                raise ReachabilityError(f"{where}: {reason}; move the phantom/patient within reach or replan "
-                                        f"the path (the robot has not moved)")
-            if offset == params.check_offsets_m[0]:
-                q_next = result.q
-        solutions.append(q_next)
-        q = q_next
+        q, refusal = _check_waypoint(model, data, frame_id, base_T_probe, q, params)
+        if refusal is not None:
+            offset, reason = refusal
+            where = (f"waypoint {i} (s = {s_m[i] * 1e3:.1f} mm, position "
+                     f"{np.array2string(base_T_probe[:3, 3] + offset * base_T_probe[:3, 2], precision=3)} m"
+                     + (f", moved {offset * 1e3:+.1f} mm along the probe axis" if offset else "") + ")")
+            raise ReachabilityError(f"{where}: {reason}; move the phantom/patient within reach or replan "
+                                    f"the path (the robot has not moved)")
+        solutions.append(q)
     return np.array(solutions)
+
+
+def reachable_mask(model: pin.Model, data: pin.Data, frame_id: int, waypoints: np.ndarray, q_start: np.ndarray,
+                   params: ReachabilityParams) -> tuple[np.ndarray, list[str]]:
+    """Which waypoints (N, 4, 4) :func:`check_path` accepts when the refused ones are left out.
+
+    The path is walked as :func:`check_path` walks it (each IK warm-started from the last accepted
+    waypoint's solution), so the accepted waypoints, in order, pass :func:`check_path` from the same
+    ``q_start``. Returns the mask (N,) bool and the reason for each refused waypoint, in order.
+    """
+    keep = np.zeros(len(waypoints), bool)
+    reasons = []
+    q = np.asarray(q_start, float)
+    for i, base_T_probe in enumerate(waypoints):
+        q_next, refusal = _check_waypoint(model, data, frame_id, base_T_probe, q, params)
+        if refusal is None:
+            keep[i], q = True, q_next
+        else:
+            reasons.append(refusal[1])
+    return keep, reasons
+
+
+def _check_waypoint(model: pin.Model, data: pin.Data, frame_id: int, base_T_probe: np.ndarray, q: np.ndarray,
+                    params: ReachabilityParams) -> tuple[np.ndarray, tuple[float, str] | None]:
+    """IK of one waypoint (and of it moved by each of ``params.check_offsets_m`` along its probe axis) from
+    ``q``: (the solution at the first offset, None), or (q, (offset, reason)) for the first refused offset."""
+    q_next = q
+    for offset in params.check_offsets_m:
+        target = base_T_probe.copy()
+        target[:3, 3] += offset * base_T_probe[:3, 2]
+        result = solve_ik(model, data, frame_id, target, q, params)
+        if not result.converged:  # the warm start may sit in a poor posture: retry from the home posture
+            result = solve_ik(model, data, frame_id, target, HOME_Q, params)
+        if not result.converged:
+            free = solve_ik(model, data, frame_id, target, q, params, respect_limits=False)
+            near = _near_limit(model, result.q, params.limit_margin_rad) if free.converged else None
+            reason = (f"it needs joint {near} past its limit" if near else
+                      f"it is out of the robot's reach (residual {result.position_error_m * 1e3:.1f} mm, "
+                      f"{np.rad2deg(result.rotation_error_rad):.1f} deg)")
+            return q, (offset, reason)
+        if offset == params.check_offsets_m[0]:
+            q_next = result.q
+    return q_next, None
 
 
 def _near_limit(model: pin.Model, q: np.ndarray, margin: float) -> str | None:

@@ -2,7 +2,8 @@
 
 Each stage's parameters are declared next to the code that uses them (``acquisition/planning.py`` holds
 ``PlanParams``, ...) with :func:`pipeline.params.param`; this module only assembles them. The defaults
-are ``data/configs/default.toml``.
+are ``data/configs/default.toml`` (the synthetic breast MRI job); ``data/configs/phantom.toml`` is the
+paper's phantom (the paper experiment's default).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from registration.register import RegisterParams
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 DEFAULT_CONFIG = DATA_DIR / "configs" / "default.toml"
+PHANTOM_CONFIG = DATA_DIR / "configs" / "phantom.toml"
 
 
 @dataclass(frozen=True)

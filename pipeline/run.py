@@ -130,8 +130,10 @@ def main_job(recalibrate: bool = False) -> list[Stage]:
     # The scan reads the plan through plan.h5 and depends on every section but the downstream stages'.
     scan_sections = tuple(f.name for f in dataclasses.fields(RunConfig)
                           if f.name not in ("seed", "plan", "experiment", "reconstruct", "register"))
+    # plan.drop_unreachable checks the plan as the scan will: reach, servo bound, start pose
+    plan_sections = ("tissue", "plan", "placement", "reachability", "servo", "trajectory", "scan")
     stages = [
-        Stage("plan", plan.run, outputs=(plan.PLAN_FILE,), sections=("tissue", "plan", "placement")),
+        Stage("plan", plan.run, outputs=(plan.PLAN_FILE,), sections=plan_sections),
         Stage("scan", scan_stage, outputs=(scan.SCAN_FILE,), inputs=(plan.PLAN_FILE,), sections=scan_sections),
         Stage("reconstruct", reconstruct_stage, outputs=("volume.h5", "volume.mha", "volume.nrrd"),
               inputs=(scan.SCAN_FILE,), sections=("reconstruct",)),
@@ -144,7 +146,7 @@ def main_job(recalibrate: bool = False) -> list[Stage]:
         rescanned = f"{RECALIBRATED_DIR}/{scan.SCAN_FILE}"
         stages += [
             Stage("replan", replan_stage, outputs=(replanned,), inputs=(register.REGISTRATION_FILE,),
-                  sections=("tissue", "plan", "placement")),
+                  sections=plan_sections),
             Stage("rescan", rescan_stage, outputs=(rescanned,), inputs=(replanned,), sections=scan_sections),
         ]
         report_inputs += (rescanned,)

@@ -3,12 +3,12 @@
 import dataclasses
 import json
 
-from pipeline.config import load_config
+from pipeline.config import PHANTOM_CONFIG, load_config
 from pipeline.experiment import run_experiment
 
 
 def test_tiny_experiment_writes_table_figures_and_recording(tmp_path):
-    cfg = load_config()
+    cfg = load_config(PHANTOM_CONFIG)
     cfg = dataclasses.replace(
         cfg, plan=dataclasses.replace(cfg.plan, length_m=0.015, centre_m=(0.0, -0.085)),
         trajectory=dataclasses.replace(cfg.trajectory, approach_duration_s=0.3, approach_height_m=0.008, settle_s=0.2,

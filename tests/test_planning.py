@@ -228,3 +228,43 @@ def test_planning_is_deterministic(wavy_surface):
     vertices, faces = wavy_surface
     a, b = (plan_path(vertices, faces, PlanParams(path="spiral")) for _ in range(2))
     assert np.array_equal(a.phantom_T_probe, b.phantom_T_probe) and np.array_equal(a.s, b.s)
+
+
+def paraboloid(X, Y):
+    """A bowl seen from below, lowest at the origin: tilt atan(2 k r) from the vertical at radius r."""
+    return -0.06 + 10.0 * (X**2 + Y**2)
+
+
+def test_radial_passes_are_diameters_through_the_centre_each_starting_near_the_last_end():
+    vertices, faces = underside_heightfield(paraboloid, half_x=0.05, half_y=0.05, n=(81, 81))
+    params = PlanParams(path="radial", radial_passes=3, radius_m=0.03, waypoint_spacing_m=SPACING)
+    planned = plan_path(vertices, faces, params)
+    assert np.unique(planned.segment).tolist() == [0, 1, 2] and planned.rays_missed == 0
+    assert_paper_frames(planned, vertices, faces)
+    p = planned.phantom_T_probe[:, :3, 3]
+    ends = []
+    for k, angle in enumerate(np.deg2rad([0.0, 60.0, 120.0])):
+        uv = p[planned.segment == k, :2]
+        direction = np.array([np.cos(angle), np.sin(angle)])
+        assert np.abs(uv @ np.array([-direction[1], direction[0]])).max() < 1e-9   # on the diameter
+        along = uv @ direction
+        assert np.isclose(np.abs(along).max(), 0.03, atol=SPACING) and along.min() < -0.028 < 0.028 < along.max()
+        ends.append((uv[0], uv[-1]))
+    for (_, previous_end), (start, end) in zip(ends[:-1], ends[1:]):
+        assert np.linalg.norm(start - previous_end) < np.linalg.norm(end - previous_end)
+
+
+def test_waypoints_tilted_past_the_limit_are_dropped_and_counted():
+    vertices, faces = underside_heightfield(paraboloid, half_x=0.05, half_y=0.05, n=(81, 81))
+    full = plan_path(vertices, faces, PlanParams(path="radial", radial_passes=2, radius_m=0.04))
+    limited = plan_path(vertices, faces, PlanParams(path="radial", radial_passes=2, radius_m=0.04, max_tilt_deg=30.0))
+    tilt = lambda planned: np.rad2deg(np.arccos(planned.phantom_T_probe[:, 2, 2]))  # from the +z rays
+    assert tilt(full).max() > 35.0 and tilt(limited).max() <= 30.0
+    # exactly the waypoints beyond 30 deg are gone (atan(2 k r) = 30 deg at r = 28.9 mm), each counted
+    assert limited.tilt_dropped == int((tilt(full) > 30.0).sum()) > 0
+    assert len(limited) == len(full) - limited.tilt_dropped
+    r = np.linalg.norm(limited.phantom_T_probe[:, :2, 3], axis=1)
+    assert r.max() <= np.tan(np.deg2rad(30.0)) / 20.0 + 1e-4
+    with pytest.raises(PlanError, match="max_tilt_deg"):
+        plan_path(vertices, faces, PlanParams(path="radial", radius_m=0.04, centre_m=(0.03, 0.0), max_tilt_deg=1.0,
+                                              radial_passes=1, direction_deg=90.0))

@@ -74,3 +74,18 @@ def test_posture_term_keeps_joints_away_from_limits_at_the_same_pose():
     middle = 0.5 * (robot.model.lowerPositionLimit + robot.model.upperPositionLimit)
     # the null-space step descends the squared distance to mid-range without moving the probe
     assert np.sum((posture.q - middle) ** 2) < 0.98 * np.sum((plain.q - middle) ** 2)
+
+
+def test_reachable_mask_leaves_out_refused_waypoints_and_the_rest_passes_check_path(robot):
+    from acquisition.reachability import reachable_mask
+
+    model, data, fid = robot
+    qs = Q_ELBOW_SIDE + np.linspace(0, 1, 5)[:, None] * np.array([0.2, -0.1, 0.1, 0.15, 0.0, -0.1, 0.2])
+    waypoints = np.stack([_fk(robot, q) for q in qs])
+    waypoints[2, :3, 3] = (1.4, 0.0, 0.7)   # out of reach
+    params = ReachabilityParams(check_offsets_m=(0.0, 0.01))
+    keep, reasons = reachable_mask(model, data, fid, waypoints, Q_ELBOW_SIDE, params)
+    assert keep.tolist() == [True, True, False, True, True]
+    assert len(reasons) == 1 and "out of the robot's reach" in reasons[0]
+    s = np.arange(int(keep.sum())) * 0.01
+    assert check_path(model, data, fid, waypoints[keep], s, Q_ELBOW_SIDE, params).shape == (4, 7)

@@ -14,7 +14,7 @@ import pytest
 from acquisition.tissue import LABEL, TissueModel
 from acquisition.trajectory import Phase
 from pipeline import cli, se3
-from pipeline.config import load_config
+from pipeline.config import PHANTOM_CONFIG, load_config
 from pipeline.params import to_dict
 from pipeline.benchmarks.coverage import mapped_coverage
 from pipeline.report import write_report
@@ -93,12 +93,12 @@ def _write_registration(path: Path) -> None:
 @pytest.fixture
 def run_dir(tmp_path) -> Path:
     """A run folder with all four stage files; the volume covers the paper phantom's whole label box."""
-    config = to_dict(load_config())
+    config = to_dict(load_config(PHANTOM_CONFIG))
     write_plan(tmp_path / "plan.h5", _plan())
     _write_scan(tmp_path / "scan.h5", config)
     # An axis-aligned volume (base frame) holding the phantom's bounding box at its true pose.
     from acquisition.tissue_models import load_tissue_model
-    tissue = load_tissue_model(load_config())
+    tissue = load_tissue_model(load_config(PHANTOM_CONFIG))
     corners = tissue.origin_m + np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * \
         (tissue.shape_xyz - 1) * tissue.spacing_m
     base = se3.apply(BASE_T_PHANTOM, corners)
@@ -149,7 +149,7 @@ def test_report_holds_the_known_numbers(run_dir):
 
 def test_config_snapshot_and_seed(run_dir):
     from dataclasses import replace
-    config = replace(load_config(), seed=1234)
+    config = replace(load_config(PHANTOM_CONFIG), seed=1234)
     text = write_report(run_dir, config).read_text()
     snapshot = json.loads((run_dir / "config.json").read_text())
     assert snapshot["seed"] == 1234 and snapshot["plan"] == to_dict(config.plan)

@@ -14,7 +14,7 @@ from acquisition.placement import true_base_T_phantom
 from acquisition.tissue_models import load_tissue_model
 from acquisition.trajectory import Phase
 from pipeline import se3
-from pipeline.config import load_config
+from pipeline.config import PHANTOM_CONFIG, load_config
 from pipeline.stages.plan import make_plan
 from pipeline.stages.scan import open_scan_file, prepare, scan_to_file
 from pipeline.store import StoreError
@@ -25,7 +25,7 @@ POWER_TOL_W = 1e-6
 
 
 def _config(**sections):
-    cfg = load_config()
+    cfg = load_config(PHANTOM_CONFIG)
     cfg = dataclasses.replace(
         cfg,
         # 30 mm into the phantom's tilting section (in-plane tilt rising to 20 deg)

@@ -13,7 +13,7 @@ from acquisition.paper_phantom import PHANTOM_STL
 from acquisition.tissue import LABEL, read_tissue
 from acquisition.tissue_models import TissueParams, load_tissue_model, voxelise_as_fat
 from acquisition.tissue_rerun import inner_structure_points, log_tissue
-from pipeline.config import load_config
+from pipeline.config import PHANTOM_CONFIG, load_config
 from pipeline.errors import InputError
 from pipeline.params import ConfigError, build
 from pipeline.recording import rerun_cli, stage_recording
@@ -26,8 +26,8 @@ def closed_outward(model) -> bool:
     return mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
 
 
-def test_default_config_is_the_paper_phantom():
-    config = load_config()
+def test_phantom_config_is_the_paper_phantom():
+    config = load_config(PHANTOM_CONFIG)
     assert config.tissue.kind == "paper_phantom"
     model = load_tissue_model(config)
     assert model.name == "paper_phantom" and closed_outward(model)

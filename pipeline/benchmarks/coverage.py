@@ -18,7 +18,7 @@ from acquisition.tissue import TissueModel
 from acquisition.tissue_models import load_tissue_model
 from pipeline import se3
 from pipeline.bench import median_seconds, note
-from pipeline.config import load_config
+from pipeline.config import PHANTOM_CONFIG, load_config
 from pipeline.store.volume import Volume
 from pipeline.summary import breast_mask, tissue_coverage
 
@@ -49,7 +49,7 @@ def sweep_volume(base_T_phantom: np.ndarray, spacing_m: float) -> Volume:
 
 
 def run(repeat: int | None = None, quick: bool = False) -> dict:
-    config = load_config()
+    config = load_config(PHANTOM_CONFIG)
     tissue = load_tissue_model(config)
     base_T_phantom = se3.make(translation=config.placement.translation_m)
     spacing = 0.001 if quick else 0.0005

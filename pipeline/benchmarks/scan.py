@@ -27,7 +27,7 @@ import numpy as np
 from acquisition.placement import true_base_T_phantom
 from acquisition.tissue_models import load_tissue_model
 from pipeline.bench import note
-from pipeline.config import load_config
+from pipeline.config import PHANTOM_CONFIG, load_config
 from pipeline.stages.plan import make_plan
 from pipeline.stages.scan import open_scan_file, prepare, scan_to_file
 
@@ -50,7 +50,7 @@ class _Timed:
 
 
 def _setup(length_m: float, reference_confidence: bool):
-    cfg = load_config()
+    cfg = load_config(PHANTOM_CONFIG)
     cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, length_m=length_m,
                                                             centre_m=(0.0, START_Y_M + length_m / 2)))
     tissue = load_tissue_model(cfg)

@@ -7,7 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from pipeline.config import load_config
+from pipeline.config import PHANTOM_CONFIG, load_config
 from pipeline.experiment import ExperimentParams, run_experiment
 from pipeline.params import build, to_dict
 
@@ -17,7 +17,8 @@ HELP = "run an experiment (paper: four paths x without/with servo x repetitions)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("name", choices=("paper",), help="the experiment (paper: Welleweerd et al. 2020, III.B)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
-    parser.add_argument("--config", type=Path, default=None, help="run config TOML (default: built-in)")
+    parser.add_argument("--config", type=Path, default=PHANTOM_CONFIG,
+                        help="run config TOML (default: data/configs/phantom.toml, the paper's phantom)")
     parser.add_argument("--workers", type=int, default=None, help="local worker processes (default: the config's)")
     parser.add_argument("--repetitions", type=int, default=None, help="repetitions per path and setting")
     parser.add_argument("--paths", type=int, nargs="+", choices=(1, 2, 3, 4), default=None, help="path variants")

@@ -4,20 +4,26 @@ The plan is computed in the phantom frame and mapped to the base frame with the 
 ``base_T_phantom`` (what a real system measures); in simulation the true pose is stored apart under
 ``/ground_truth``. With a config, the surface is the config's tissue model and the poses come from
 ``[placement]``; with a user's surface, ``base_T_phantom`` is given (identity by default) and no truth
-is known.
+is known. With ``plan.drop_unreachable`` the waypoints the robot cannot reach are left out here (each
+pass splits where they were), checked exactly as the scan stage will check the plan.
 """
 
 from __future__ import annotations
 
 import zlib
+from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
 from acquisition.placement import assumed_base_T_phantom, true_base_T_phantom
+from acquisition.reachability import ReachabilityError, check_path, reachable_mask
+from acquisition.robot_model import HOME_Q, RobotModel
 from acquisition.planning import VARIANTS, PlanParams, apply_variant, plan_path
 from acquisition.tissue_models import load_tissue_model
+from acquisition.trajectory import along_axis
 from pipeline import se3
 from pipeline.config import RunConfig
 from pipeline.params import to_dict
@@ -37,6 +43,9 @@ def make_plan(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams, bas
     if true_base_T_phantom is not None:
         true_base_T_phantom = se3.check_rigid(true_base_T_phantom, "true base_T_phantom")
     planned = plan_path(vertices_m, faces, params)
+    if planned.tilt_dropped:
+        say(f"plan: dropped {planned.tilt_dropped} waypoints where the skin tilts more than "
+            f"{params.max_tilt_deg:g} deg from the ray direction (plan.max_tilt_deg)")
     phantom_T_probe = apply_variant(planned.phantom_T_probe, params.variant, params.ray_direction)
     return Plan(base_T_probe=base_T_phantom @ phantom_T_probe, phantom_T_probe=phantom_T_probe, s=planned.s,
                 segment=planned.segment, surface_vertices_m=np.asarray(vertices_m, float),
@@ -64,12 +73,68 @@ def run(config: RunConfig, out_dir: str | Path, *, surface: tuple[np.ndarray, np
         assumed = np.eye(4) if base_T_phantom is None else base_T_phantom
         truth = None
     plan = make_plan(*surface, config.plan, assumed, surface_name=surface_name, true_base_T_phantom=truth)
+    if config.plan.drop_unreachable:
+        plan = drop_unreachable(plan, config)
     path = write_plan(Path(plan_file) if plan_file is not None else out_dir / PLAN_FILE, plan)
     with stage_recording(out_dir, "plan") as rec:
         log_plan(rec, plan)
     say(f"plan: {len(plan)} waypoints ({plan.path_kind}, variant {plan.variant}: {plan.variant_name}, "
         f"{int(plan.segment.max()) + 1} pass(es), {plan.s[-1] * 1e3:.0f} mm) -> {path}")
     return path
+
+
+def drop_unreachable(plan: Plan, config: RunConfig) -> Plan:
+    """``plan`` without the waypoints the scan stage's reachability check would refuse.
+
+    The scan starts from the inverse kinematics of a start pose above the first waypoint (from the home
+    configuration) and walks the path warm-started; a waypoint is refused when it, or it moved by the
+    servo's translation bound along the probe axis, is out of reach or within the limit margin of a joint.
+    Passes split where waypoints were dropped; pieces shorter than 2 waypoints are dropped too.
+    """
+    robot = RobotModel()
+    bound = config.servo.max_translation_m if config.servo.enabled else 0.0
+    reach = replace(config.reachability, check_offsets_m=tuple(sorted({0.0, -bound, bound})))
+    clearance = config.trajectory.approach_height_m + config.scan.start_clearance_m
+    keep = np.ones(len(plan), bool)
+    reasons: list[str] = []
+    while keep.any():  # a new first waypoint moves the start pose: check again from there
+        first = int(np.argmax(keep))
+        start = along_axis(plan.base_T_probe[first], -clearance)
+        try:
+            q_start = check_path(robot.model, robot.data, robot.probe_frame, start[None], np.zeros(1), HOME_Q,
+                                 replace(reach, check_offsets_m=(0.0,)))[0]
+        except ReachabilityError as exc:
+            keep[first] = False
+            reasons.append("its start pose " + str(exc).split(": ", 1)[1].split(";")[0])
+            continue
+        mask, why = reachable_mask(robot.model, robot.data, robot.probe_frame, plan.base_T_probe[keep], q_start, reach)
+        if mask[0]:
+            idx = np.flatnonzero(keep)
+            keep[idx[~mask]] = False
+            reasons += why
+            break
+        keep[first] = False
+        reasons.append(why[0])
+    # passes: split at dropped waypoints, then keep the pieces of 2 or more waypoints
+    piece = np.cumsum(np.r_[True, np.diff(plan.segment) != 0] | np.r_[True, ~keep[:-1]])
+    sizes = Counter(piece[keep].tolist())
+    keep &= np.array([sizes.get(p, 0) >= 2 for p in piece])
+    if not keep.any():
+        raise ReachabilityError(f"none of the {len(plan)} waypoints is reachable ({Counter(reasons).most_common(1)[0][0]}); "
+                                f"move the phantom/patient within reach (placement.translation_m) or replan the path")
+    segment = np.unique(piece[keep], return_inverse=True)[1].astype(np.int64)
+    dropped = len(plan) - int(keep.sum())
+    if dropped:
+        kinds = Counter(r.split(" (")[0] for r in reasons)
+        say(f"plan: dropped {dropped} of {len(plan)} waypoints the robot cannot reach: "
+            + "; ".join(f"{n} x {k}" for k, n in kinds.most_common()))
+    s_kept, s_new, end = plan.s[keep], np.empty(int(keep.sum())), 0.0
+    for k in range(int(segment.max()) + 1):  # arc length continues across passes, not across the gaps
+        sel = segment == k
+        s_new[sel] = end + (s_kept[sel] - s_kept[sel][0])
+        end = s_new[sel][-1]
+    return replace(plan, base_T_probe=plan.base_T_probe[keep], phantom_T_probe=plan.phantom_T_probe[keep],
+                   s=s_new, segment=segment)
 
 
 def log_plan(rec: rr.RecordingStream, plan: Plan) -> None:
