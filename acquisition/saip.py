@@ -91,13 +91,13 @@ class SaipParams:
       stiffness: the flat-punch stiffness of the 38 x 10 mm face on the 20 kPa phantom is 0.55 N/mm, so
       0.2 J is at most 15 N at 27 mm.
     - The budget also has to carry the kinetic energy of following the reference. About its face the
-      probe's arm has up to ~1.4 kg m^2 of inertia in the scan postures (the face is 0.2 m from the
-      flange), so a reference turning at w costs T ~ 0.7 w^2 J: at the paper phantom's planned turn rates
+      probe's arm has up to ~1.5 kg m^2 of inertia in the scan postures (the face is 0.2 m from the
+      flange), so a reference turning at w costs T ~ 0.75 w^2 J: at the paper phantom's planned turn rates
       at 10 mm/s (up to 0.95 rad/s) T alone exceeds Emax, lambda collapses, and the energy-limited spring
       (its force ~ 2 (Emax - T) / error falls as the error grows) lets the robot fall 30 mm / 26 deg behind.
       The trajectory therefore turns at most ``max_rotation_rate_rad_s`` = 0.25 rad/s
-      (:func:`acquisition.trajectory.scan_timing`): T <= 0.044 J, a fifth of Emax, and the rest holds a
-      lag of 4.5 deg (Ko) or 17 mm (Kt) at full stiffness.
+      (:func:`acquisition.trajectory.scan_timing`): T <= 0.047 J, under a quarter of Emax, and the rest
+      holds a lag of 4.5 deg (Ko) or 17 mm (Kt) at full stiffness.
     - Power: 1 W is 10 N at 0.1 m/s, ten times a 10 N press sliding at 10 mm/s.
     - Damping B: light (the joint damping also drags slow motions: tracking lag ~ B dq / K), enough to
       settle a step within about a second, and B dt / I << 1 for the distal joints at the 5 ms period.

@@ -255,8 +255,8 @@ def scan_timing(waypoints: np.ndarray, s_m: np.ndarray, params: TrajectoryParams
 
     Each segment between waypoints takes its length at ``scan_speed_m_s``, or longer so that its rotation
     (slerp, a constant rate within the segment) runs at most ``max_rotation_rate_rad_s``. Following a
-    turn of the probe about its face means swinging the arm (about 1.4 kg m^2 about the face in the scan
-    postures): at 1 rad/s that is ~0.7 J of kinetic energy, beyond the SAIP budget, so the robot would
+    turn of the probe about its face means swinging the arm (up to 1.5 kg m^2 about the face in the scan
+    postures): at 1 rad/s that is ~0.75 J of kinetic energy, beyond the SAIP budget, so the robot would
     lag and the energy limit would cut the spring (see :class:`acquisition.saip.SaipParams`).
     """
     rel = np.einsum("nji,njk->nik", waypoints[:-1, :3, :3], waypoints[1:, :3, :3])

@@ -237,3 +237,29 @@ def test_bad_inputs_are_refused(model):
 def test_period_must_be_a_multiple_of_the_physics_step():
     with pytest.raises(PeriodError, match="whole multiple"):
         MujocoRobot(Scene(SceneParams()), 0.0025)
+
+
+# Postures the robot took on the paper phantom's planned path (scan.h5 /control/q at s = 0, 90, 130, 180 mm), deg.
+SCAN_POSTURES_DEG = ([34.7, 84.7, 83.0, 89.6, 84.2, 83.7, 55.4], [18.0, 85.8, 72.3, 78.7, 72.5, 107.5, 61.9],
+                     [63.2, 79.2, 83.7, 83.0, 112.4, 71.5, 14.1], [50.6, 88.2, 77.4, 90.6, 85.6, 79.0, 40.7])
+
+
+def test_turning_at_the_reference_rate_limit_leaves_most_of_the_energy_budget_to_the_spring(model):
+    """The SaipParams argument: a probe turn about its face at the trajectory's max_rotation_rate costs
+    under a quarter of Emax in kinetic energy (operational-space inertia of the pinocchio model), while
+    the paper phantom's planned turn rate at 10 mm/s (0.95 rad/s) would exceed Emax by itself."""
+    from acquisition.trajectory import TrajectoryParams
+
+    rate, emax = TrajectoryParams().max_rotation_rate_rad_s, SaipParams().max_energy_j
+    for q_deg in SCAN_POSTURES_DEG:
+        dyn = model.dynamics(np.radians(q_deg), np.zeros(7))
+        J = dyn.jacobian
+        inertia = np.linalg.inv(J @ np.linalg.solve(dyn.M, J.T))   # (6, 6) about the probe frame
+        for axis in (3, 4):                                          # about probe x (out of plane), y (in plane)
+            twist = np.zeros(6)
+            twist[axis] = rate
+            dq = np.linalg.solve(dyn.M, J.T @ inertia @ twist)       # the least-energy joint motion for it
+            assert J @ dq == pytest.approx(twist, abs=1e-9)
+            kinetic = 0.5 * dq @ dyn.M @ dq
+            assert kinetic < emax / 4
+            assert kinetic * (0.95 / rate) ** 2 > emax or axis == 4
