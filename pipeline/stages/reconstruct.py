@@ -59,19 +59,22 @@ def run(config: RunConfig, out_dir: str | Path, *, input_file: str | Path | None
 
 
 def log_volume(rec: rr.RecordingStream, volume: Volume, isosurface_percentile: float = 90.0) -> None:
-    """Log three orthogonal slices through the centre and an isosurface under world/volume (base frame)."""
+    """Log three orthogonal slices through the scanned region (only where frames reached) and an isosurface
+    under world/volume (base frame)."""
     data = volume.data
     known = volume.mask | volume.filled
     base_T_voxel = volume.base_T_voxel()
     hi = float(np.percentile(data[known], 99.5)) if known.any() else 1.0
     nz, ny, nx = data.shape
     size = (nx, ny, nz)
+    # the slices cross at the median voxel the scan reached (x, y, z index), else at the box centre
+    middle = np.median(np.argwhere(known), axis=0)[::-1].astype(int) if known.any() else np.array(size) // 2
     # plane name -> (in-plane axis u, in-plane axis v, fixed axis); voxel axes 0, 1, 2 = x, y, z
     for name, (u, v, w) in {"xy": (0, 1, 2), "xz": (0, 2, 1), "yz": (1, 2, 0)}.items():
         grid = np.zeros((size[u], size[v], 3), np.int64)
         grid[..., u] = np.arange(size[u])[:, None]
         grid[..., v] = np.arange(size[v])[None, :]
-        grid[..., w] = size[w] // 2
+        grid[..., w] = middle[w]
         step = max(1, int(np.ceil(max(grid.shape[:2]) / SLICE_MAX_SIDE)))
         grid = grid[::step, ::step]
         a, b = grid.shape[:2]
@@ -80,9 +83,13 @@ def log_volume(rec: rr.RecordingStream, volume: Volume, isosurface_percentile: f
         idx = grid.reshape(-1, 3)
         points = idx @ base_T_voxel[:3, :3].T + base_T_voxel[:3, 3]
         grey = np.clip(data[idx[:, 2], idx[:, 1], idx[:, 0]] / max(hi, 1e-12) * 255, 0, 255).astype(np.uint8)
-        colors = np.stack([grey, grey, grey, np.where(known[idx[:, 2], idx[:, 1], idx[:, 0]], 255, 60)], -1)
+        colors = np.stack([grey, grey, grey], -1)
         k = np.arange(a * b).reshape(a, b)[:-1, :-1].ravel()
         tri = np.concatenate([np.stack([k, k + b, k + 1], 1), np.stack([k + 1, k + b, k + b + 1], 1)])
+        # Only where the scan reached: the viewer draws mesh colours opaque, so voxels no frame hit are left out.
+        tri = tri[known[idx[:, 2], idx[:, 1], idx[:, 0]][tri].all(axis=1)]
+        if not len(tri):
+            continue
         rec.log(f"world/volume/slice_{name}", rr.Mesh3D(vertex_positions=points, triangle_indices=tri,
                                                         vertex_colors=colors), static=True)
     values = data[known]

@@ -22,13 +22,15 @@ from acquisition.placement import true_base_T_phantom
 from acquisition.probe import ProbeParams
 from acquisition.raycast import SurfaceRaycaster
 from acquisition.reachability import check_path
+from acquisition.robot_log import log_robot_geometry, log_robot_pose
+from acquisition.robot_model import JOINT_NAMES
 from acquisition.robot_session import CONTROL_FIELDS, RobotSession
 from acquisition.scan_loop import ClosedLoopScan, ScanResult, frame_fields
+from acquisition.scene import SceneParams
 from acquisition.servo_features import FEATURE_NAMES
 from acquisition.surface_feedforward import SurfaceFeedforward
 from acquisition.trajectory import MultiPassTrajectory, Phase, ScanTrajectory, along_axis
 from acquisition.ultrasound import UltrasoundSimulator
-from pipeline import se3
 from pipeline.config import RunConfig
 from pipeline.params import to_dict
 from pipeline.progress import say
@@ -40,6 +42,17 @@ SCAN_FILE = "scan.h5"
 _NOISE_STREAM = zlib.crc32(b"scan-noise")
 # The control log goes to the recording at most this often (s); scan.h5 holds every row.
 _RECORD_CONTROL_PERIOD_S = 0.02
+# Recording look: JPEG quality of the 2D image views, colours of the executed path and the SAIP limits,
+# and the series names (with units) the plots' legends show.
+_JPEG_QUALITY = 90
+_TEXTURE_STEP = 2   # the image plane in 3D shows every 2nd row and column (full size in the 2D view)
+_EXECUTED_COLOUR, _LIMIT_COLOUR = [255, 200, 40], [200, 60, 60]
+_SERIES_NAMES = {"plots/confidence/c_mean": "mean confidence", "plots/servo/z_mm": "z (mm)",
+                 "plots/servo/theta_deg": "theta (deg)", "plots/contact/force_n": "normal force (N)",
+                 "plots/energy/total_energy_j": "E_tot = T + V (J)", "plots/energy/kinetic_energy_j": "T kinetic (J)",
+                 "plots/energy/spring_energy_j": "V spring (J)", "plots/power/motion_power_w": "P_m motion (W)",
+                 "plots/power/controller_power_w": "P_c controller (W)", "plots/saip/lambda": "lambda (energy)",
+                 "plots/saip/beta": "beta (power)"}
 
 
 def prepare(config: RunConfig, plan: Plan, tissue, base_T_phantom: np.ndarray, seed: int) -> ClosedLoopScan:
@@ -100,16 +113,21 @@ def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStre
             last_logged[0] = row["time"]
             log_control(rec, row)
 
+    executed: list[np.ndarray] = []
+
     def on_frame(frame: dict) -> None:
         write_pending()
         writer.append_frame(frame)
         if rec is not None:
             log_frame(rec, frame, loop.probe, loop.session)
+            executed.append(frame["ground_truth/base_T_probe"][:3, 3])
 
     with writer:
         result = loop.run(on_frame=on_frame, on_control=on_control)
         write_pending()
         writer.set_attrs({"stop_reason": result.stop_reason})
+    if rec is not None:
+        log_scan_end(rec, np.reshape(executed, (-1, 3)), loop.session, result.duration_s)
     return result
 
 
@@ -137,19 +155,53 @@ def run(config: RunConfig, out_dir: str | Path, plan_file: str | Path | None = N
     say(f"scan: {len(plan)} waypoints, {plan.s[-1] * 1e3:.0f} mm at {config.trajectory.scan_speed_m_s * 1e3:.0f} mm/s, "
         f"servo {'on (' + config.servo.controller + ')' if config.servo.enabled else 'off'} -> {path}")
     with stage_recording(out_dir, "scan") as rec:
-        log_static(rec, tissue, truth, plan)
+        log_static(rec, tissue, truth, loop.session)
         result = scan_to_file(loop, writer, rec=rec)
     say(f"scan: {result.n_frames} frames, {result.duration_s:.1f} s simulated, stop: {result.stop_reason}")
     return path
 
 
-def log_static(rec: rr.RecordingStream, tissue, base_T_phantom: np.ndarray, plan: Plan) -> None:
-    """The tissue surface at its true pose and the reference path."""
-    rec.log("world/phantom", rr.Mesh3D(vertex_positions=se3.apply(base_T_phantom, tissue.surface_vertices_m),
-                                       triangle_indices=tissue.surface_faces, albedo_factor=[235, 200, 170, 140]),
+def log_static(rec: rr.RecordingStream, tissue, base_T_phantom: np.ndarray, session: RobotSession) -> None:
+    """The tissue at its true pose (``world/phantom``, its skin in the phantom frame), the bed, the robot's
+    link shapes and the plots' series names with units and the SAIP limits."""
+    rec.log("world/phantom", rr.Transform3D(translation=base_T_phantom[:3, 3], mat3x3=base_T_phantom[:3, :3]),
             static=True)
-    rec.log("world/scan/reference_path", rr.LineStrips3D([plan.base_T_probe[:, :3, 3]], colors=[40, 200, 80],
-                                                         radii=0.0004), static=True)
+    rec.log("world/phantom/skin", rr.Mesh3D(vertex_positions=tissue.surface_vertices_m,
+                                            triangle_indices=tissue.surface_faces,
+                                            albedo_factor=[235, 200, 170, 90]), static=True)
+    _log_bed(rec, session.scene.params)
+    log_robot_geometry(rec)
+    for path, name in _SERIES_NAMES.items():
+        rec.log(path, rr.SeriesLines(names=name), static=True)
+    rec.log("plots/tanks/energy", rr.SeriesLines(names=[f"{joint} (J)" for joint in JOINT_NAMES]), static=True)
+    for path, name in (("plots/energy/limit_j", "Emax (J)"), ("plots/power/limit_w", "Pmax (W)")):
+        rec.log(path, rr.SeriesLines(names=name, colors=_LIMIT_COLOUR, widths=1.0), static=True)
+
+
+def log_scan_end(rec: rr.RecordingStream, executed_m: np.ndarray, session: RobotSession, end_s: float) -> None:
+    """After the loop: the executed probe path (N, 3) and the SAIP limits Emax, Pmax as lines over the scan."""
+    if len(executed_m):
+        rec.log("world/scan/executed_path", rr.LineStrips3D([executed_m], colors=_EXECUTED_COLOUR, radii=0.0005),
+                static=True)
+    saip = session.controller.params
+    for t in (0.0, end_s):
+        rec.set_time("time", duration=t)
+        rec.log("plots/energy/limit_j", rr.Scalars(saip.max_energy_j))
+        rec.log("plots/power/limit_w", rr.Scalars(saip.max_power_w))
+
+
+def _log_bed(rec: rr.RecordingStream, params: SceneParams) -> None:
+    """The bed as four slabs around the breast hole (the scene's geometry, ``acquisition.scene``)."""
+    cx, cy = params.hole_center_xy_m
+    half_l, half_w, h = params.bed_length_m / 2, params.bed_width_m / 2, params.hole_size_m / 2
+    x0, x1, y0, y1 = cx - half_l, cx + half_l, cy - half_w, cy + half_w
+    slabs = np.array([((x0, cx - h), (y0, y1)), ((cx + h, x1), (y0, y1)),
+                      ((cx - h, cx + h), (y0, cy - h)), ((cx - h, cx + h), (cy + h, y1))])   # (4, xy, lo/hi)
+    z = params.bed_top_m - params.bed_thickness_m / 2
+    centers = np.column_stack([slabs.mean(axis=2), np.full(4, z)])
+    half_sizes = np.column_stack([np.diff(slabs, axis=2)[..., 0] / 2, np.full(4, params.bed_thickness_m / 2)])
+    rec.log("world/bed", rr.Boxes3D(centers=centers, half_sizes=half_sizes, colors=[[80, 115, 150, 110]],
+                                    fill_mode="solid"), static=True)
 
 
 def _quad(probe: ProbeParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -165,14 +217,16 @@ def log_frame(rec: rr.RecordingStream, frame: dict, probe: ProbeParams, session:
     true_pose = frame["ground_truth/base_T_probe"]
     rec.log("world/probe", rr.Transform3D(translation=true_pose[:3, 3], mat3x3=true_pose[:3, :3]))
     corners, triangles, uv = _quad(probe)
-    rgb = np.repeat(frame["image"][..., None], 3, axis=2)
+    texture = np.repeat(frame["image"][::_TEXTURE_STEP, ::_TEXTURE_STEP, None], 3, axis=2)   # textures are RGB
     rec.log("world/probe/image_plane", rr.Mesh3D(vertex_positions=corners, triangle_indices=triangles,
-                                                 vertex_texcoords=uv, albedo_texture=rgb))
-    rec.log("world/robot", rr.LineStrips3D([session.link_positions()], colors=[255, 140, 0], radii=0.02))
+                                                 vertex_texcoords=uv, albedo_texture=texture,
+                                                 face_rendering="DoubleSided"))
+    log_robot_pose(rec, session.model, session.scene.data.qpos.copy())
     rec.log("world/scan/base_T_ref", rr.Points3D([frame["base_T_ref"][:3, 3]], colors=[40, 200, 80], radii=0.0015))
     rec.log("world/scan/base_T_vs", rr.Points3D([frame["base_T_vs"][:3, 3]], colors=[230, 60, 200], radii=0.0015))
-    rec.log("image/ultrasound", rr.Image(frame["image"]))
-    rec.log("image/confidence", rr.Image((np.clip(frame["confidence"], 0, 1) * 255).astype(np.uint8)))
+    rec.log("image/ultrasound", rr.Image(frame["image"]).compress(jpeg_quality=_JPEG_QUALITY))
+    confidence = (np.clip(frame["confidence"], 0, 1) * 255).astype(np.uint8)
+    rec.log("image/confidence", rr.Image(confidence).compress(jpeg_quality=_JPEG_QUALITY))
     rec.log("plots/confidence/c_mean", rr.Scalars(frame["c_mean"]))
     rec.log("plots/servo/z_mm", rr.Scalars(frame["adj_z_m"] * 1e3))
     rec.log("plots/servo/theta_deg", rr.Scalars(np.rad2deg(frame["adj_theta_rad"])))
