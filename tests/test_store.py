@@ -80,7 +80,7 @@ def test_unfinished_scan_reads_written_frames_and_refuses_overwrite(tmp_path):
         w.append_frame(_frame(i))
     # the process dies half-way through a frame: its image is written but not counted, and the
     # datasets extend beyond n_frames (they grow a chunk at a time); those rows are ignored
-    w._datasets["frames", "image"].write(3, np.full((1, 145, 100), 9, np.uint8))
+    w._datasets["frames", "image"].append(np.full((1, 145, 100), 9, np.uint8))
     w._f.flush()
     w._f.close()
     with h5py.File(path, "r") as f:

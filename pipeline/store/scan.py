@@ -20,21 +20,22 @@ every frame written so far readable; :func:`read_scan` reads only the rows count
 from __future__ import annotations
 
 import json
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
 import numpy as np
-from h5py import h5a, h5s
+from h5py import h5a
 
 from pipeline import se3, store
 
 KIND, VERSION = "scan", 1
 REQUIRED_FRAME_FIELDS = ("image", "base_T_probe", "time")
-# Compressed frame fields (standard HDF5 filters; level 1: 0.3 / 0.9 ms per 145 x 100 frame against 0.3 /
-# 2.0 ms at gzip's default level 4; images 1 % larger, maps 18 % smaller (the byte shuffle helps floats).
-COMPRESSION = {"image": dict(compression="gzip", compression_opts=1),
-               "confidence": dict(compression="gzip", compression_opts=1, shuffle=True)}
+# Compressed frame fields: the images, with gzip level 1 (0.27 ms per 145 x 100 frame, 11 kB; gzip's
+# default level 4 is no smaller). The float32 confidence maps stay raw: shuffle + gzip would save 40 %
+# (58 -> 36 kB per frame) for 0.9 ms per frame, more than the rest of the writing together.
+GZIP_LEVEL = {"image": 1}
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,36 +65,43 @@ class Scan:
 
 
 class _Rows:
-    """One dataset appended row by row through HDF5's low-level calls (h5py's slicing costs ~70 us per
-    call, and a frame writes some 40 datasets). The extent grows a chunk at a time; :meth:`trim` cuts it
-    to the rows written. Rows beyond ``n_frames`` / ``n_control`` (a killed writer leaves up to a chunk of
-    them) are never read back."""
+    """One dataset appended row by row. The rows of the current chunk are kept in memory, and the chunk is
+    written whole (H5Dwrite_chunk; deflated here for a gzip dataset) after every append: 3 us per dataset,
+    against 10 us through a hyperslab selection and 70 us through h5py's slicing, and a frame appends to
+    some 40 datasets. The extent grows a chunk at a time; :meth:`trim` cuts it to the rows appended. A
+    killed writer leaves up to a chunk of zero rows beyond ``n_frames`` / ``n_control``, never read back.
+    """
 
-    def __init__(self, dataset: h5py.Dataset):
+    def __init__(self, dataset: h5py.Dataset, gzip_level: int | None = None):
         self.dataset = dataset
         self.row_shape = dataset.shape[1:]
-        self.dtype = dataset.dtype
-        self.grow = dataset.chunks[0]
-        self.capacity = dataset.shape[0]
-        self._file_space = dataset.id.get_space()
-        self._one_row = h5s.create_simple((1, *self.row_shape))
+        self.rows = 0
+        self._extent = 0
+        self._chunk = np.zeros(dataset.chunks, dataset.dtype)
+        self._gzip_level = gzip_level
         self._origin = (0,) * len(self.row_shape)
 
-    def write(self, start: int, values: np.ndarray) -> None:
-        """Write rows ``values`` (k, *row_shape), already C-contiguous of this dataset's dtype, at ``start``."""
-        k = len(values)
-        if start + k > self.capacity:
-            self.capacity = start + k + self.grow - (start + k) % self.grow
-            self.dataset.id.set_extent((self.capacity, *self.row_shape))
-            self._file_space = self.dataset.id.get_space()
-        self._file_space.select_hyperslab((start, *self._origin), (k, *self.row_shape))
-        memory = self._one_row if k == 1 else h5s.create_simple(values.shape)
-        self.dataset.id.write(memory, self._file_space, values)
+    def append(self, values: np.ndarray) -> None:
+        """Append rows ``values`` (k, *row_shape), cast to the dataset's dtype."""
+        size, k, done = len(self._chunk), len(values), 0
+        while done < k:
+            at = self.rows % size
+            if at == 0:
+                self._chunk[:] = 0
+                self._extent = self.rows + size
+                self.dataset.id.set_extent((self._extent, *self.row_shape))
+            n = min(size - at, k - done)
+            self._chunk[at:at + n] = values[done:done + n]
+            data = self._chunk if self._gzip_level is None else zlib.compress(self._chunk, self._gzip_level)
+            self.dataset.id.write_direct_chunk((self.rows - at, *self._origin), data)
+            self.rows += n
+            done += n
 
-    def trim(self, rows: int) -> None:
-        if self.capacity != rows:
-            self.dataset.id.set_extent((rows, *self.row_shape))
-            self.capacity = rows
+    def trim(self) -> None:
+        """Cut the extent to the rows appended."""
+        if self._extent != self.rows:
+            self.dataset.id.set_extent((self.rows, *self.row_shape))
+            self._extent = self.rows
 
 
 class ScanWriter:
@@ -110,8 +118,8 @@ class ScanWriter:
     attrs : metadata stored as root attributes (strings, numbers) or JSON (dicts/lists).
     ground_truth : static simulation truth, name -> array (e.g. ``base_T_phantom``).
 
-    Images and confidence maps are stored one frame per compressed chunk, so each frame is compressed
-    once, when it is flushed (a chunk of several frames was recompressed, and rewritten elsewhere in the
+    Images are stored one frame per compressed chunk, so each frame is compressed once, when it is
+    flushed (a chunk of several frames was recompressed, and rewritten elsewhere in the
     file, at every flush: 4x the time and 3x the file size).
     """
 
@@ -146,13 +154,14 @@ class ScanWriter:
             g = f.require_group(group)
             for name, (shape, dtype) in fields.items():
                 shape = tuple(shape)
-                compression = COMPRESSION.get(name, {}) if group == "frames" else {}
+                level = GZIP_LEVEL.get(name) if group == "frames" else None
                 row_bytes = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
-                chunk_rows = 1 if compression else max(1, min(256, (1 << 18) // row_bytes))
+                chunk_rows = 1 if level is not None else max(1, min(256, (1 << 18) // row_bytes))
                 where = f if name.startswith("ground_truth/") else g
-                self._datasets[group, name] = _Rows(where.create_dataset(
-                    name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, chunks=(chunk_rows, *shape),
-                    **compression))
+                dataset = where.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype,
+                                               chunks=(chunk_rows, *shape), compression=None if level is None
+                                               else "gzip", compression_opts=level)
+                self._datasets[group, name] = _Rows(dataset, level)
         self._n_frames = 0
         self._n_control = 0
         f.swmr_mode = True
@@ -163,7 +172,7 @@ class ScanWriter:
         self._check("frames", self._frame_names, values, self._n_frames)
         for name in self._frame_names:
             rows = self._datasets["frames", name]
-            rows.write(self._n_frames, np.ascontiguousarray(values[name], rows.dtype).reshape(1, *rows.row_shape))
+            rows.append(np.reshape(values[name], (1, *rows.row_shape)))
         self._n_frames += 1
         self._set_count("n_frames", self._n_frames)
         self._f.flush()
@@ -184,7 +193,7 @@ class ScanWriter:
             return
         for name in self._control_names:
             column = self._datasets["control", name]
-            column.write(self._n_control, np.ascontiguousarray(rows[name], column.dtype).reshape(k, *column.row_shape))
+            column.append(np.reshape(rows[name], (k, *column.row_shape)))
         self._n_control += k
         self._set_count("n_control", self._n_control)
 
@@ -206,8 +215,8 @@ class ScanWriter:
     def close(self, complete: bool = True) -> None:
         """Close the file; ``complete`` marks the scan finished (a crash leaves it False)."""
         if self._f.id.valid:
-            for (group, _), rows in self._datasets.items():
-                rows.trim(self._n_frames if group == "frames" else self._n_control)
+            for rows in self._datasets.values():
+                rows.trim()
             for attr in self._count_attrs.values():
                 attr.close()
             self._f.attrs["complete"] = bool(complete)
