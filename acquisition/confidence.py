@@ -87,11 +87,11 @@ class ConfidenceMapper:
             self._degree = np.zeros((height, width))
             self._source = np.zeros((height - 2, width))
         _conductances(scaled, self.alpha, self.beta, self.gamma, self._conductances, self._degree, self._source)
-        self._cholesky.factor(self._degree[1:-1], self._conductances[:, 1:-1])
         out = np.empty((height, width))
         out[0] = 1.0
         out[-1] = 0.0
-        out[1:-1] = np.clip(self._cholesky.solve(self._source), 0.0, 1.0)
+        out[1:-1] = np.clip(self._cholesky.solve(self._degree[1:-1], self._conductances[:, 1:-1], self._source),
+                            0.0, 1.0)
         return out
 
 

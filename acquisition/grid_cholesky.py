@@ -7,9 +7,15 @@ dissection: the grid is cut by whole rows or columns into halves, recursively, d
 a line is a separator of an 8-connected grid) and computes the multifrontal structure once: for every
 node of the dissection tree its front (the node's own unknowns, then the ring of grid points around
 its rectangle, which belong to ancestor separators), where each matrix entry lands in which front, and
-how each child's update matrix adds into its parent's front. A numeric factorisation then only fills
-fronts and calls LAPACK/BLAS on them (``dpotrf``, ``dtrsm``, ``dsyrk`` from SciPy's Cython bindings,
-called from numba), small fronts by plain loops; solves run over the stored factor columns.
+how each child's update matrix adds into its parent's front (in runs of consecutive rows). A numeric
+factorisation then only fills fronts and calls LAPACK/BLAS on them (``dpotrf``, ``dtrsm``, ``dsyrk``
+from SciPy's Cython bindings, called from numba; even on fronts of 20-40 unknowns they beat plain numba
+loops 2-5x), with the forward substitution done node by node while the node's front is in cache; the
+backward substitution runs over the stored factor columns.
+
+Cost on the confidence maps' 143 x 100 grid: about 31 Mflop per factorisation, 60 % of it in the 60
+largest fronts (which BLAS runs at ~20 Gflop/s on one core); the rest goes to some 1600 small fronts,
+the extend-adds and the substitutions.
 """
 
 from __future__ import annotations
@@ -21,7 +27,6 @@ import numpy as np
 from numba.extending import get_cython_function_address
 
 LEAF_SIZE = 16  # a rectangle of at most this many unknowns is one dense block (measured: 8-32 alike)
-BLAS_FRONT = 40  # fronts at least this large go to LAPACK/BLAS, smaller ones to plain loops (measured)
 # Stencil directions of the conductances (k, row offset, column offset): the edge from (r, c) to
 # (r + dr, c + dc); each edge is stored once, at its lower-right end for k < 3 and lower-left for k = 3.
 DIRECTIONS = ((0, -1, 0), (1, 0, -1), (2, -1, -1), (3, 1, -1))
@@ -41,7 +46,7 @@ _CHARS = np.frombuffer(b"LNTR", dtype=np.uint8).copy()  # the BLAS option letter
 
 
 class NotPositiveDefiniteError(ValueError):
-    """The matrix handed to :meth:`GridCholesky.factor` is not positive definite."""
+    """The matrix handed to :meth:`GridCholesky.solve` is not positive definite."""
 
 
 class GridCholesky:
@@ -51,7 +56,8 @@ class GridCholesky:
     ----------
     shape : (h, w) grid of unknowns, h, w >= 1; unknown (r, c) has index r * w + c.
 
-    After :meth:`factor` (per matrix), :meth:`solve` gives A^-1 b.
+    :meth:`solve` factors one matrix of the pattern and solves one system with it; ``flops`` is the
+    floating-point operation count of one factorisation.
     """
 
     def __init__(self, shape: tuple[int, int]):
@@ -62,109 +68,110 @@ class GridCholesky:
         nodes = []  # (rectangle (r0, r1, c0, c1), own unknowns, children indices), in postorder
         _dissect(0, h, 0, w, w, nodes)
         n = h * w
+        n_nodes = len(nodes)
+        own_sizes = np.array([len(own) for _, own, _ in nodes], np.int64)
         order = np.concatenate([own for _, own, _ in nodes])
         position = np.empty(n, np.int64)
         position[order] = np.arange(n)
-        grid = np.arange(n).reshape(h, w)
-        fronts, own_sizes = [], []
-        for (r0, r1, c0, c1), own, _ in nodes:
-            box = (slice(max(r0 - 1, 0), r1 + 1), slice(max(c0 - 1, 0), c1 + 1))
-            outside = np.ones(grid.shape, bool)
-            outside[r0:r1, c0:c1] = False
-            ring = grid[box][outside[box]]
-            ring = ring[np.argsort(position[ring])]
-            fronts.append(np.concatenate([own, ring]))
-            own_sizes.append(len(own))
-        sizes = np.array([len(f) for f in fronts], np.int64)
-        own_sizes = np.array(own_sizes, np.int64)
+        node_of = np.repeat(np.arange(n_nodes), own_sizes)[position]  # the node eliminating each unknown
+        fronts = [np.concatenate((own, _ring(rectangle, h, w, position))) for rectangle, own, _ in nodes]
+        sizes = np.array([len(front) for front in fronts], np.int64)
         updates = sizes - own_sizes
+        front_index = np.concatenate(fronts)  # global unknowns of every front, front after front
+        front_start = np.concatenate(([0], np.cumsum(sizes)))
+        lookup = _FrontLookup(front_index, sizes, n)
         # Factor columns of node i: own_sizes[i] columns of sizes[i] entries, column-major, at factor_start[i].
         factor_start = np.concatenate(([0], np.cumsum(own_sizes * sizes)))
-        update_start, peak = _place_updates(updates, [children for _, _, children in nodes])
-        # Where each matrix entry goes: local (row, col) with row >= col in the front of the node that
-        # eliminates the earlier of the two unknowns. Values are indexed as [diagonal (n), conductances (4n)].
-        local = np.full(n, -1, np.int64)
-        entry_node, entry_dst, entry_src, entry_sign = [], [], [], []
-        relative, relative_start = [], [0]
-        for i, ((r0, r1, c0, c1), own, children) in enumerate(nodes):
-            local[fronts[i]] = np.arange(sizes[i])
-            for child in children:
-                relative.append(local[fronts[child][own_sizes[child]:]])
-                relative_start.append(relative_start[-1] + updates[child])
-            rr, cc = np.divmod(own, w)
-            entry_node.append(np.full(len(own), i))
-            entry_dst.append(local[own] * sizes[i] + local[own])
-            entry_src.append(own)
-            entry_sign.append(np.ones(len(own)))
-            for k, dr, dc in DIRECTIONS:
-                for sign_dir in (1, -1):  # the edge stored at (r, c) towards (r+dr, c+dc), then its mirror
-                    r2, c2 = rr + sign_dir * dr, cc + sign_dir * dc
-                    inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
-                    v, u = own[inside], r2[inside] * w + c2[inside]
-                    later = position[u] > position[v]
-                    v, u = v[later], u[later]
-                    store = v if sign_dir == 1 else u  # the unknown at which the edge's conductance is stored
-                    entry_node.append(np.full(len(v), i))
-                    entry_dst.append(local[v] * sizes[i] + local[u])  # column of v, row of u (u later)
-                    entry_src.append(n + k * n + store)
-                    entry_sign.append(-np.ones(len(v)))
+        children_of = [children for _, _, children in nodes]
+        update_start, peak = _place_updates(updates, children_of)
+        # Where each matrix entry goes: (column, row) = (earlier, later unknown) in the front of the node
+        # eliminating the earlier one. Values are indexed as [diagonal (n), conductances (4n)].
+        unknowns = np.arange(n)
+        entry_node, entry_dst, entry_src, entry_sign = [node_of], [], [unknowns], [np.ones(n)]
+        diagonal_local = lookup(node_of, unknowns)
+        entry_dst.append(diagonal_local * sizes[node_of] + diagonal_local)
+        rows, cols = np.divmod(unknowns, w)
+        for k, dr, dc in DIRECTIONS:
+            inside = (rows + dr >= 0) & (rows + dr < h) & (cols + dc >= 0) & (cols + dc < w)
+            v = unknowns[inside]
+            u = v + dr * w + dc
+            earlier = np.where(position[v] < position[u], v, u)
+            later = v + u - earlier
+            node = node_of[earlier]
+            entry_node.append(node)
+            entry_dst.append(lookup(node, earlier) * sizes[node] + lookup(node, later))
+            entry_src.append(n + k * n + v)
+            entry_sign.append(-np.ones(len(v)))
         entry_node = np.concatenate(entry_node)
         by_node = np.argsort(entry_node, kind="stable")
-        self._entry_start = np.searchsorted(entry_node[by_node], np.arange(len(nodes) + 1)).astype(np.int64)
-        self._entry_dst = np.concatenate(entry_dst)[by_node].astype(np.int64)
-        self._entry_src = np.concatenate(entry_src)[by_node].astype(np.int64)
+        self._entry_start = np.concatenate(([0], np.cumsum(np.bincount(entry_node, minlength=n_nodes))))
+        self._entry_dst = np.concatenate(entry_dst)[by_node]
+        self._entry_src = np.concatenate(entry_src)[by_node]
         self._entry_sign = np.concatenate(entry_sign)[by_node]
-        child_count = np.array([len(c) for _, _, c in nodes], np.int64)
-        self._child_start = np.concatenate(([0], np.cumsum(child_count))).astype(np.int64)
-        self._children = np.array([c for _, _, cs in nodes for c in cs], np.int64)
-        self._relative = np.concatenate(relative) if relative else np.zeros(0, np.int64)
-        self._relative_start = np.array(relative_start, np.int64)
+        # Extend-add maps: the rows of each child's update matrix in its parent's front, cut into runs of
+        # consecutive parent rows (none crossing from the parent's own columns into its update block).
+        children = np.array([c for cs in children_of for c in cs], np.int64)
+        parents = np.repeat(np.arange(n_nodes), [len(cs) for cs in children_of])
+        lengths = updates[children]
+        relative_start = np.concatenate(([0], np.cumsum(lengths)))
+        pair = np.repeat(np.arange(len(children)), lengths)
+        within = np.arange(relative_start[-1]) - relative_start[pair]
+        ring_rows = front_index[front_start[children][pair] + own_sizes[children][pair] + within]
+        relative = lookup(parents[pair], ring_rows)
+        cut = within == 0
+        cut[1:] |= (np.diff(relative) != 1) | (relative[1:] == own_sizes[parents[pair]][1:])
+        run_pair = np.concatenate((pair[cut], np.arange(len(children))))
+        run_value = np.concatenate((within[cut], lengths))
+        by_pair = np.lexsort((run_value, run_pair))
+        self._runs = run_value[by_pair]
+        self._run_start = np.concatenate(([0], np.cumsum(np.bincount(run_pair, minlength=len(children)))))
+        self._child_start = np.concatenate(([0], np.cumsum([len(cs) for cs in children_of]))).astype(np.int64)
+        self._children = children
+        self._relative = relative
+        self._relative_start = relative_start
         self._sizes, self._own_sizes = sizes, own_sizes
         self._factor_start = factor_start.astype(np.int64)
         self._update_start = update_start
-        self._front_index = np.concatenate(fronts).astype(np.int64)  # global unknowns of every front
-        self._front_start = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
-        self.factor_values = np.zeros(int(factor_start[-1]))
+        self._front_index = front_index
+        self._front_start = front_start
+        self._factor_values = np.zeros(int(factor_start[-1]))
         self._updates = np.zeros(max(peak, 1))
         self._local = np.zeros(int(sizes.max()))
         self._values = np.zeros(5 * n)
         self._ints = np.zeros(4, np.int32)
         self._doubles = np.zeros(2)
         self.flops = float(np.sum(own_sizes ** 3 / 3 + own_sizes ** 2 * updates + own_sizes * updates ** 2))
-        self._factored = False
 
-    def factor(self, diagonal: np.ndarray, conductances: np.ndarray) -> None:
-        """Factor A = diag(diagonal) - (the conductances on the 8-connected edges).
+    def solve(self, diagonal: np.ndarray, conductances: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """x = A^-1 rhs for A = diag(diagonal) - (the conductances on the 8-connected edges).
 
         Parameters
         ----------
         diagonal : (h, w) array, the matrix diagonal.
         conductances : (4, h, w) array; [k, r, c] joins (r, c) to (r + dr, c + dc) for (k, dr, dc) in
             :data:`DIRECTIONS`; entries whose neighbour lies off the grid are ignored.
+        rhs : (h, w) array.
 
-        Raises NotPositiveDefiniteError if a pivot is not positive.
+        Returns the (h, w) solution. The forward substitution runs inside the factorisation, node by
+        node while its front is in cache; the backward one follows. Raises NotPositiveDefiniteError if
+        a pivot is not positive.
         """
         n = self.shape[0] * self.shape[1]
         self._values[:n] = np.ravel(diagonal)
         self._values[n:] = np.ravel(conductances)
-        failed = _factor(self._values, self._entry_start, self._entry_dst, self._entry_src, self._entry_sign,
-                         self._child_start, self._children, self._relative, self._relative_start,
-                         self._sizes, self._own_sizes, self._factor_start, self._update_start,
-                         self.factor_values, self._updates, self._ints, self._doubles, _CHARS,
-                         _DPOTRF, _DTRSM, _DSYRK)
-        self._factored = failed < 0
+        x = np.array(rhs, dtype=np.float64).reshape(n)
+        failed = _factor_forward(x, self._values, self._entry_start, self._entry_dst, self._entry_src,
+                                 self._entry_sign, self._child_start, self._children, self._relative,
+                                 self._relative_start, self._runs, self._run_start, self._sizes,
+                                 self._own_sizes, self._factor_start, self._update_start, self._front_index,
+                                 self._front_start, self._factor_values, self._updates, self._local,
+                                 self._ints, self._doubles, _CHARS, _DPOTRF, _DTRSM, _DSYRK)
         if failed >= 0:
             raise NotPositiveDefiniteError(f"matrix is not positive definite (a pivot of dissection node "
                                            f"{failed} is <= 0); check the diagonal and conductances")
-
-    def solve(self, rhs: np.ndarray) -> np.ndarray:
-        """A^-1 rhs for the last factored matrix; ``rhs`` (h, w) or (h * w,), the result has its shape."""
-        if not self._factored:
-            raise RuntimeError("GridCholesky.solve needs a successful factor() first")
-        x = np.array(rhs, dtype=np.float64).ravel()
-        _solve(x, self.factor_values, self._factor_start, self._front_index, self._front_start,
-               self._sizes, self._own_sizes, self._local)
-        return x.reshape(np.shape(rhs))
+        _backward(x, self._factor_values, self._factor_start, self._front_index, self._front_start,
+                  self._sizes, self._own_sizes, self._local)
+        return x.reshape(self.shape)
 
 
 def _dissect(r0: int, r1: int, c0: int, c1: int, width: int, nodes: list) -> int:
@@ -186,41 +193,19 @@ def _dissect(r0: int, r1: int, c0: int, c1: int, width: int, nodes: list) -> int
         m = (r0 + r1) // 2
         children = [_dissect(a, b, c0, c1, width, nodes) for a, b in ((r0, m), (m + 1, r1)) if b > a]
         rows, cols = slice(m, m + 1), slice(c0, c1)
-    r, c = np.mgrid[rows, cols]
-    nodes.append(((r0, r1, c0, c1), (r * width + c).ravel(), children))
+    own = (np.arange(rows.start, rows.stop)[:, None] * width + np.arange(cols.start, cols.stop)).ravel()
+    nodes.append(((r0, r1, c0, c1), own, children))
     return len(nodes) - 1
 
 
 @numba.njit(**_NJIT)
-def _partial_cholesky(columns, f, s, update):
-    """Eliminate the s own unknowns of a front: ``columns`` holds its first s columns (column-major,
-    f rows, lower triangle), ``update`` its trailing (f - s) x (f - s) block (lower triangle). On return
-    ``columns`` holds the factor's columns and ``update`` the Schur complement; False if a pivot is
-    not positive."""
-    u = f - s
-    for k in range(s):
-        pivot = columns[k * f + k]
-        if not pivot > 0.0:
-            return False
-        pivot = np.sqrt(pivot)
-        columns[k * f + k] = pivot
-        inverse = 1.0 / pivot
-        for i in range(k + 1, f):
-            columns[k * f + i] *= inverse
-        for j in range(k + 1, s):
-            lj = columns[k * f + j]
-            for i in range(j, f):
-                columns[j * f + i] -= columns[k * f + i] * lj
-        for j in range(u):
-            lj = columns[k * f + s + j]
-            for i in range(j, u):
-                update[j * u + i] -= columns[k * f + s + i] * lj
-    return True
+def _partial_cholesky(columns, f, s, update, ints, doubles, chars, dpotrf, dtrsm, dsyrk):
+    """Eliminate the s own unknowns of a front by LAPACK dpotrf, BLAS dtrsm and dsyrk.
 
-
-@numba.njit(**_NJIT)
-def _partial_cholesky_blas(columns, f, s, update, ints, doubles, chars, dpotrf, dtrsm, dsyrk):
-    """As :func:`_partial_cholesky`, by LAPACK dpotrf, BLAS dtrsm and dsyrk."""
+    ``columns`` holds the front's first s columns (column-major, f rows, lower triangle), ``update``
+    its trailing (f - s) x (f - s) block (lower triangle). On return ``columns`` holds the factor's
+    columns and ``update`` the Schur complement; False if a pivot is not positive.
+    """
     ints[0], ints[1], ints[2], ints[3] = s, f, f - s, 0
     lower, no, transposed, right = chars[0:].ctypes, chars[1:].ctypes, chars[2:].ctypes, chars[3:].ctypes
     dpotrf(lower, ints[0:].ctypes, columns.ctypes, ints[1:].ctypes, ints[3:].ctypes)
@@ -237,10 +222,12 @@ def _partial_cholesky_blas(columns, f, s, update, ints, doubles, chars, dpotrf, 
 
 
 @numba.njit(**_NJIT)
-def _factor(values, entry_start, entry_dst, entry_src, entry_sign, child_start, children, relative,
-            relative_start, sizes, own_sizes, factor_start, update_start, factor_values, updates,
-            ints, doubles, chars, dpotrf, dtrsm, dsyrk):
-    """Multifrontal numeric factorisation over the nodes in postorder; -1, or the failing node.
+def _factor_forward(x, values, entry_start, entry_dst, entry_src, entry_sign, child_start, children,
+                    relative, relative_start, runs, run_start, sizes, own_sizes, factor_start, update_start,
+                    front_index, front_start, factor_values, updates, local, ints, doubles, chars,
+                    dpotrf, dtrsm, dsyrk):
+    """Multifrontal numeric factorisation over the nodes in postorder, each node's part of the forward
+    substitution L y = x (in place in x) right after it; -1, or the node whose pivot failed.
 
     A node's front is split in two: its first s columns are assembled in place in the factor storage,
     its trailing block (the update matrix its parent adds) in ``updates``.
@@ -260,44 +247,45 @@ def _factor(values, entry_start, entry_dst, entry_src, entry_sign, child_start, 
             uc = sizes[child] - own_sizes[child]
             source = updates[update_start[child]:update_start[child] + uc * uc]
             rel = relative[relative_start[t]:relative_start[t + 1]]
+            run = runs[run_start[t]:run_start[t + 1]]  # boundaries of runs of consecutive rel values
+            q = 0
             for jc in range(uc):
+                while run[q + 1] <= jc:
+                    q += 1
                 col = rel[jc]
                 if col < s:
                     target = columns[col * f:(col + 1) * f]
-                    for ir in range(jc, uc):
-                        target[rel[ir]] += source[jc * uc + ir]
+                    shift = 0
                 else:
                     target = update[(col - s) * u:(col - s + 1) * u]
-                    for ir in range(jc, uc):
-                        target[rel[ir] - s] += source[jc * uc + ir]
-        if f >= BLAS_FRONT:
-            ok = _partial_cholesky_blas(columns, f, s, update, ints, doubles, chars, dpotrf, dtrsm, dsyrk)
-        else:
-            ok = _partial_cholesky(columns, f, s, update)
-        if not ok:
+                    shift = s
+                first = jc
+                for p in range(q, len(run) - 1):
+                    last = run[p + 1]
+                    row = rel[first] - shift - first
+                    for ir in range(first, last):
+                        target[row + ir] += source[jc * uc + ir]
+                    first = last
+        if not _partial_cholesky(columns, f, s, update, ints, doubles, chars, dpotrf, dtrsm, dsyrk):
             return i
-    return -1
-
-
-@numba.njit(**_NJIT)
-def _solve(x, factor_values, factor_start, front_index, front_start, sizes, own_sizes, local_buffer):
-    """x <- A^-1 x: L y = x over the nodes in postorder, then L' x = y in reverse, via each front."""
-    n_nodes = len(sizes)
-    for i in range(n_nodes):
-        f, s, start = sizes[i], own_sizes[i], factor_start[i]
         index = front_index[front_start[i]:front_start[i] + f]
-        local = local_buffer[:f]
         for k in range(f):
             local[k] = x[index[k]]
         for k in range(s):
-            column = factor_values[start + k * f:start + (k + 1) * f]
+            column = columns[k * f:(k + 1) * f]
             value = local[k] / column[k]
             local[k] = value
             for row in range(k + 1, f):
                 local[row] -= column[row] * value
         for k in range(f):
             x[index[k]] = local[k]
-    for i in range(n_nodes - 1, -1, -1):
+    return -1
+
+
+@numba.njit(**_NJIT)
+def _backward(x, factor_values, factor_start, front_index, front_start, sizes, own_sizes, local_buffer):
+    """x <- L^-T x over the nodes in reverse postorder (the backward substitution)."""
+    for i in range(len(sizes) - 1, -1, -1):
         f, s, start = sizes[i], own_sizes[i], factor_start[i]
         index = front_index[front_start[i]:front_start[i] + f]
         local = local_buffer[:f]
@@ -334,3 +322,31 @@ def _place_updates(updates: np.ndarray, children: list) -> tuple[np.ndarray, int
             del live[child]
         live[i] = (offset, offset + size)
     return start, peak
+
+
+def _ring(rectangle: tuple[int, int, int, int], h: int, w: int, position: np.ndarray) -> np.ndarray:
+    """The grid points around a rectangle (r0, r1, c0, c1) of an (h, w) grid, in elimination order."""
+    r0, r1, c0, c1 = rectangle
+    rows = np.arange(max(r0 - 1, 0), min(r1 + 1, h))
+    cols = np.arange(max(c0 - 1, 0), min(c1 + 1, w))
+    inner = ((rows >= r0) & (rows < r1))[:, None] & ((cols >= c0) & (cols < c1))[None, :]
+    ring = (rows[:, None] * w + cols)[~inner]
+    return ring[np.argsort(position[ring])]
+
+
+class _FrontLookup:
+    """Local index of a grid unknown within a node's front: ``lookup(nodes, unknowns)`` (arrays)."""
+
+    def __init__(self, front_index: np.ndarray, sizes: np.ndarray, n: int):
+        node = np.repeat(np.arange(len(sizes)), sizes)
+        keys = node * n + front_index
+        self._order = np.argsort(keys)
+        self._keys = keys[self._order]
+        self._local = (np.arange(len(front_index)) - np.repeat(np.cumsum(sizes) - sizes, sizes))[self._order]
+        self._n = n
+
+    def __call__(self, nodes: np.ndarray, unknowns: np.ndarray) -> np.ndarray:
+        keys = nodes * self._n + unknowns
+        at = np.searchsorted(self._keys, keys)
+        assert np.array_equal(self._keys[np.minimum(at, len(self._keys) - 1)], keys), "unknown not in front"
+        return self._local[at]

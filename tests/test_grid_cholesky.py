@@ -40,14 +40,11 @@ def laplacian_system(shape, rng, grounding=1e-3):
 def test_solves_like_scipy(shape):
     rng = np.random.default_rng(sum(shape))
     diagonal, conductances = laplacian_system(shape, rng)
-    cholesky = GridCholesky(shape)
-    cholesky.factor(diagonal, conductances)
     rhs = rng.standard_normal(shape)
     expected = sla.spsolve(sparse_matrix(diagonal, conductances), rhs.ravel()).reshape(shape)
-    x = cholesky.solve(rhs)
+    x = GridCholesky(shape).solve(diagonal, conductances, rhs)
     assert x.shape == shape
     assert np.abs(x - expected).max() <= 1e-9 * np.abs(expected).max()
-    assert np.allclose(cholesky.solve(rhs.ravel()), expected.ravel(), rtol=0, atol=1e-9 * np.abs(expected).max())
 
 
 def test_refactoring_the_same_layout_gives_each_matrix_its_own_solution():
@@ -57,9 +54,8 @@ def test_refactoring_the_same_layout_gives_each_matrix_its_own_solution():
     rhs = rng.standard_normal(shape)
     for _ in range(3):
         diagonal, conductances = laplacian_system(shape, rng)
-        cholesky.factor(diagonal, conductances)
         expected = sla.spsolve(sparse_matrix(diagonal, conductances), rhs.ravel()).reshape(shape)
-        assert np.abs(cholesky.solve(rhs) - expected).max() <= 1e-9 * np.abs(expected).max()
+        assert np.abs(cholesky.solve(diagonal, conductances, rhs) - expected).max() <= 1e-9 * np.abs(expected).max()
 
 
 def test_an_indefinite_matrix_is_refused():
@@ -69,9 +65,10 @@ def test_an_indefinite_matrix_is_refused():
     diagonal[17, 11] -= 1.0  # a negative eigenvalue
     cholesky = GridCholesky(shape)
     with pytest.raises(NotPositiveDefiniteError, match="not positive definite"):
-        cholesky.factor(diagonal, conductances)
-    with pytest.raises(RuntimeError, match="factor"):
-        cholesky.solve(np.ones(shape))
+        cholesky.solve(diagonal, conductances, np.ones(shape))
+    diagonal += 1.0 + 1e-3  # the same layout then solves a good matrix
+    expected = sla.spsolve(sparse_matrix(diagonal, conductances), np.ones(shape[0] * shape[1])).reshape(shape)
+    assert np.abs(cholesky.solve(diagonal, conductances, np.ones(shape)) - expected).max() <= 1e-9 * np.abs(expected).max()
 
 
 def test_an_empty_grid_is_refused():
