@@ -60,6 +60,13 @@ def stage_recording(out_dir: str | Path, stage: str) -> Iterator[rr.RecordingStr
 
 
 def rerun_cli() -> str:
+    """The ``rerun`` executable: rerun-sdk's Linux binary itself where present (its Python wrapper would
+    leave the viewer running when killed), else the wrapper next to this Python, else ``rerun`` on PATH."""
+    import rerun_cli as package
+
+    binary = Path(package.__file__).with_name("rerun")
+    if sys.platform.startswith("linux") and binary.is_file():
+        return str(binary)
     exe = Path(sys.executable).with_name("rerun")
     return str(exe) if exe.exists() else (shutil.which("rerun") or "rerun")
 
@@ -75,7 +82,7 @@ _EYE = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=[0.13, -0.19, -0.0
                          eye_up=[0.0, 0.0, 1.0])
 _ROOM_EYE = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=[0.30, -1.00, -0.50],
                               look_target=[-0.25, 0.0, -0.42], eye_up=[0.0, 0.0, 1.0])
-_CLOSE_EYE = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=[0.16, -0.22, -0.20],
+_CLOSE_EYE = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=[0.12, -0.16, -0.15],
                                look_target=[0.0, 0.0, -0.03], eye_up=[0.0, 0.0, 1.0])
 # What the scan view leaves out at first (each can be switched on in the viewer's blueprint panel): the
 # plan's details, the volume and the registration overlay have their own tabs (the volume's slices
@@ -96,13 +103,15 @@ def _plot(entity: str, title: str) -> rrb.TimeSeriesView:
 
 
 def blueprint(active_tab: int = 0) -> rrb.Blueprint:
-    """The layout a newcomer sees first (``active_tab`` 0), in four tabs on the ``time`` timeline (seconds of scan time):
+    """The layout a newcomer sees first (``active_tab`` 0), in tabs on the ``time`` timeline (seconds of scan time):
 
-    - scan: the 3D scene (bed, tissue, robot, probe with the live image in place, planned and executed
-      path, volume slices), the ultrasound image and its confidence map, mean confidence and contact force;
+    - scan: the 3D scene close up (tissue, probe with the live image in place, planned and executed path)
+      and as a room (bed, tissue, robot), the ultrasound image and its confidence map, mean confidence and
+      contact force;
     - time series: all plots (confidence, servo adjustments, force, energy, power, lambda/beta, tanks);
     - plan: the planned surface, path, waypoint frames and rays (``waypoint`` timeline steps the probe);
-    - registration: the MRI skin at the assumed and the registered pose, contact points, the volume.
+    - volume: the reconstruction's slices in the tissue;
+    - registration: the MRI skin at the assumed and the registered pose, the contact points.
     """
     plots = dict(PLOTS)
     scan = rrb.Horizontal(
@@ -119,11 +128,12 @@ def blueprint(active_tab: int = 0) -> rrb.Blueprint:
         column_shares=[3, 2], name="scan")
     series = rrb.Grid(*(_plot(entity, title) for entity, title in PLOTS), grid_columns=2, name="time series")
     plan = _scene("plan (assumed tissue pose)", _CLOSE_EYE, ["/world/plan/**", "/world/phantom/**"])
-    registration = _scene("registration and volume", _CLOSE_EYE,
-                          ["/world/registration/**", "/world/volume/**", "/world/phantom/**"],
-                          ("world/phantom/skin", "world/volume/slice_xy", "world/volume/slice_xz", "world/volume/slice_yz"))
+    volume = _scene("volume: slices through the scanned region (isosurface hidden)", _CLOSE_EYE,
+                    ["/world/volume/**", "/world/phantom/**"], ("world/volume/isosurface", "world/volume/bounds"))
+    registration = _scene("registration: skin before (red) and after (green), contact points by distance",
+                          _CLOSE_EYE, ["/world/registration/**"])
     return rrb.Blueprint(
-        rrb.Tabs(scan, series, rrb.Horizontal(plan, name="plan"),
+        rrb.Tabs(scan, series, rrb.Horizontal(plan, name="plan"), rrb.Horizontal(volume, name="volume"),
                  rrb.Horizontal(registration, name="registration"), active_tab=active_tab),
         rrb.TimePanel(timeline="time", state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),

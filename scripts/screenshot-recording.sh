@@ -27,10 +27,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import rerun_cli
 from rerun.experimental import ViewerClient
 
-from pipeline.recording import blueprint, merge_run
+from pipeline.recording import blueprint, merge_run, rerun_cli
 
 PORT = 9877
 
@@ -38,8 +37,8 @@ PORT = 9877
 def screenshot(rrd: Path, png: Path, time_s: str) -> float:
     """Open ``rrd`` in a fresh headless viewer, put the time cursor at ``time_s`` (default: mid-scan), save
     the whole window as ``png``; return the time shown (s)."""
-    # The viewer binary itself (not its Python wrapper), in its own process group so it is stopped with it.
-    viewer = subprocess.Popen([str(Path(rerun_cli.__file__).with_name("rerun")), "--headless", "--renderer",
+    # In its own process group, so that it is stopped with everything it started.
+    viewer = subprocess.Popen([rerun_cli(), "--headless", "--renderer",
                                "vulkan", "--window-size", "1600x900", "--port", str(PORT), "--hide-welcome-screen"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
