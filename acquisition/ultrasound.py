@@ -169,13 +169,42 @@ def _lens_reverberation(rf, c, r_front, r_back, spacing_m, dz, two_k0):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n, out):
+    """Nearest-voxel labels of the material samples k < n below the skin point (sample k at depth
+    (k + 1/2) du below it), into ``out``; a loop of its own so that the compiler vectorises it."""
+    px, py, pz = p[0], p[1], p[2]
+    dx, dy, dw = direction[0], direction[1], direction[2]
+    for k in range(n):
+        t = t_skin + (k + 0.5) * du
+        out[k] = _label(labels, origin, inv_spacing, px + t * dx, py + t * dy, pz + t * dw)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _add_scatter(rf, c, p, direction, rows, t_m, weight, occupancy_, m, inv_cell, seed, s_re, s_im):
+    """Diffuse scatter of the first ``m`` recorded samples of line c: sample j lies t_m[j] along the beam
+    from the face point p and adds weight[j] times its scatterer to rf[rows[j], c]. The scatterers are
+    drawn in a loop of their own (the compiler vectorises the hash), then added in order."""
+    px, py, pz = p[0], p[1], p[2]
+    dx, dy, dw = direction[0], direction[1], direction[2]
+    for j in range(m):
+        t = t_m[j]
+        s_re[j], s_im[j] = scatterer(px + t * dx, py + t * dy, pz + t * dw, inv_cell, seed, occupancy_[j])
+    for j in range(m):
+        n = rows[j]
+        rf[n, c, 0] += weight[j] * s_re[j]
+        rf[n, c, 1] += weight[j] * s_im[j]
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_step, amplitude, occupancy_,
                   compliance, points, direction, indentation, gel_gap_m, tolerance_m, dz, n_material,
                   support_depth_m, max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back,
-                  rf, coupled, stress, lab_u, comp_u, strain, zd):
+                  rf, coupled, stress, lab_u, comp_u, strain, zd, column, rows, t_m, weight, occupied, s_re, s_im):
     """Complex reflectivity (rf: (N, C, 2) real and imaginary parts) of every scan line, before the PSF.
 
-    The material column and the display are sampled at the same step ``dz`` (m).
+    The material column and the display are sampled at the same step ``dz`` (m). The remaining
+    arguments are scratch buffers: lab_u, comp_u, strain, column (n_material,), zd (n_material + 1,),
+    rows, t_m, weight, occupied, s_re, s_im (N,).
     """
     du = dz
     n_display = rf.shape[0]
@@ -195,10 +224,9 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
         # The material column below the undeformed skin point, and its support.
         first_tissue = -1
         n_support = n_u
+        _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n_u, column)
         for k in range(n_u):
-            t = t_skin + (k + 0.5) * du  # sample k is the segment [k du, (k + 1) du) below the skin
-            lab = _label(labels, origin, inv_spacing, p[0] + t * direction[0], p[1] + t * direction[1],
-                         p[2] + t * direction[2])
+            lab = column[k]  # sample k is the segment [k du, (k + 1) du) below the skin
             if lab == AIR:
                 if first_tissue < 0 and k * du <= tolerance_m:
                     lab = GEL  # a thin gap between the face and the voxelised skin: gel
@@ -233,6 +261,7 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
         prev = front
         gain = 1.0
         k = 0
+        m = 0  # samples that scatter, added after the pass
         for n in range(n_display):
             z = (n + 0.5) * dz
             if z < zd[0]:
@@ -251,14 +280,15 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
                 gain *= 1.0 - r * r
                 prev = lab
             if amplitude[lab] > 0.0:
-                t = t_skin + u
-                s_re, s_im = scatterer(p[0] + t * direction[0], p[1] + t * direction[1], p[2] + t * direction[2],
-                                       inv_cell, seed, occupancy_[lab])
-                rf[n, c, 0] += gain * amplitude[lab] * s_re
-                rf[n, c, 1] += gain * amplitude[lab] * s_im
+                rows[m] = n
+                t_m[m] = t_skin + u
+                weight[m] = gain * amplitude[lab]
+                occupied[m] = occupancy_[lab]
+                m += 1
             gain *= attenuation_step[lab]
             if gain < 1e-7:
                 break  # -140 dB: below any display
+        _add_scatter(rf, c, p, direction, rows, t_m, weight, occupied, m, inv_cell, seed, s_re, s_im)
 
 
 class UltrasoundSimulator:
@@ -328,8 +358,11 @@ class UltrasoundSimulator:
         self.tgc_db = (2.0 * p.tgc_db_cm_mhz * f0 / 1e6 * rows_z * 100.0 + p.gain_db).astype(np.float32)[:, None]
         self.noise_power = np.float32(10.0 ** (p.noise_db / 10.0))
         self.speckle_seed = np.uint64(speckle_seed)
+        n_display = self.n_display
         self._scratch = (np.zeros(self.n_material, np.uint8), np.zeros(self.n_material),
-                         np.zeros(self.n_material), np.zeros(self.n_material + 1))
+                         np.zeros(self.n_material), np.zeros(self.n_material + 1), np.zeros(self.n_material, np.uint8),
+                         np.zeros(n_display, np.int64), np.zeros(n_display), np.zeros(n_display), np.zeros(n_display),
+                         np.zeros(n_display), np.zeros(n_display))
 
     def _axial_pulse(self) -> tuple[np.ndarray, np.ndarray]:
         """Analytic Gaussian pulse sampled at the internal step: real and imaginary taps (T, 1) float32."""
