@@ -2,16 +2,28 @@
 
 One scan of a 40 mm stretch of the paper phantom's tilting section (path 1, the PD servo on), with
 every part the real loop runs: MuJoCo physics at 1 kHz with the probe-tissue contact every step, the
-SAIP controller on pinocchio every 5 ms behind the FRI-like interface, and at 24 Hz the ultrasound
-frame (contact indentation and compression), its confidence map, the servo features and the servo.
-Nothing is written to disk (the scan.h5 writer is timed separately as ``writer_ms_per_frame``).
+SAIP controller on pinocchio every 5 ms behind the FRI-like interface, at 24 Hz the ultrasound frame
+(contact indentation and compression), its confidence map, the servo features and the servo, and every
+frame and control row appended to a ``scan.h5`` (flushed per frame) in a temporary directory, as
+``rbus scan`` writes it (the recording, which ``rbus scan`` also writes, is not included).
 
 ``realtime_factor`` is simulated seconds over wall-clock seconds (median over the runs; the phases
-approach, descend, settle, scan, lift, retract and the final hold included). ``breakdown_ms_per_sim_s``
-splits the wall time per simulated second into physics + contact, controller, simulator, confidence
-map and the rest (features, servo, trajectory, bookkeeping). The obvious alternative is the same loop
-with the reference confidence map (MONAI's ``UltrasoundConfidenceMap``, a scipy spsolve per frame)
-instead of the cached, warm-started multigrid solver; ``speedup`` is their ratio.
+approach, descend, settle, scan, lift, retract and the final hold included); ``realtime_factor_cpu``
+the same over the process's CPU time, which other jobs on a shared machine disturb less.
+``breakdown_ms_per_sim_s`` splits the wall time per simulated second (of the fastest run) into
+
+- ``physics``: MuJoCo stepping behind the FRI-like interface (``fri.command`` without the contact),
+- ``contact``: the probe-tissue contact wrench every physics step, with its nearest-point queries,
+- ``saip``: the SAIP controller (pinocchio dynamics, spatial spring, energy/power limits, tanks),
+- ``ultrasound``: the simulated frame (geometric gap, reflectivity, PSF, display),
+- ``confidence``: the confidence map,
+- ``servo``: the servo features and the PD step,
+- ``storage``: appending frames and control rows to ``scan.h5``,
+- ``other``: the rest (trajectory, control-row bookkeeping, tracking noise, frame assembly).
+
+The obvious alternative is the same loop with the reference confidence map (MONAI's
+``UltrasoundConfidenceMap``, a scipy spsolve per frame) instead of the project's solver; ``speedup``
+is their ratio.
 """
 
 from __future__ import annotations
@@ -24,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+import acquisition.scan_loop
 from acquisition.placement import true_base_T_phantom
 from acquisition.tissue_models import load_tissue_model
 from pipeline.bench import note
@@ -61,66 +74,74 @@ def _setup(length_m: float, reference_confidence: bool):
         from monai.data.ultrasound_confidence_map import UltrasoundConfidenceMap
         monai_map = UltrasoundConfidenceMap(alpha=2.0, beta=90.0, gamma=0.05, mode="B", sink_mode="all")
         loop.images.confidence = lambda image: monai_map(image.astype(np.float64))
-    return cfg, truth, loop
+    return truth, loop
 
 
 def _one_run(length_m: float, reference_confidence: bool = False) -> dict:
-    _, _, loop = _setup(length_m, reference_confidence)
-    fri, session = loop.session.fri, loop.session
-    parts = {"physics_contact": _Timed(fri.command), "controller": _Timed(session.controller.step),
-             "simulator": _Timed(loop.images.simulator.frame), "confidence": _Timed(loop.images.confidence)}
-    fri.command, session.controller.step = parts["physics_contact"], parts["controller"]
-    loop.images.simulator.frame, loop.images.confidence = parts["simulator"], parts["confidence"]
-    t0 = time.perf_counter()
-    result = loop.run()
-    wall = time.perf_counter() - t0
+    truth, loop = _setup(length_m, reference_confidence)
+    session, images = loop.session, loop.images
+    fri, contact = session.fri, session.fri.contact_model
+    timers = {"command": _Timed(fri.command), "contact": _Timed(contact.wrench_in_base),
+              "saip": _Timed(session.controller.step), "frame": _Timed(images.simulator.frame),
+              "gap": _Timed(images.simulator.indentation), "confidence": _Timed(images.confidence),
+              "servo_step": _Timed(loop.servo.step)}
+    fri.command, contact.wrench_in_base = timers["command"], timers["contact"]
+    session.controller.step, loop.servo.step = timers["saip"], timers["servo_step"]
+    images.simulator.frame, images.simulator.indentation = timers["frame"], timers["gap"]
+    images.confidence = timers["confidence"]
+    # the servo features are a module global of the scan loop: timed while this scan runs
+    timers["features"] = acquisition.scan_loop.servo_features = _Timed(acquisition.scan_loop.servo_features)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            writer = open_scan_file(Path(tmp) / "scan.h5", truth, {}, overwrite=True)
+            timers["frames"], timers["rows"] = _Timed(writer.append_frame), _Timed(writer.append_control_rows)
+            writer.append_frame, writer.append_control_rows = timers["frames"], timers["rows"]
+            cpu0, t0 = time.process_time(), time.perf_counter()
+            result = scan_to_file(loop, writer)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    finally:
+        acquisition.scan_loop.servo_features = timers["features"].fn
+    s = {k: v.seconds for k, v in timers.items()}
+    seconds = {"physics": s["command"] - s["contact"], "contact": s["contact"], "saip": s["saip"],
+               "ultrasound": s["frame"] + s["gap"], "confidence": s["confidence"],
+               "servo": s["servo_step"] + s["features"], "storage": s["frames"] + s["rows"]}
+    seconds["other"] = wall - sum(seconds.values())
     sim = result.duration_s
-    breakdown = {k: round(v.seconds / sim * 1e3, 2) for k, v in parts.items()}
-    breakdown["rest"] = round((wall - sum(v.seconds for v in parts.values())) / sim * 1e3, 2)
     return {"simulated_s": round(sim, 3), "wall_s": round(wall, 3), "realtime_factor": sim / wall,
-            "frames": result.n_frames, "stop_reason": result.stop_reason, "breakdown_ms_per_sim_s": breakdown}
-
-
-def _writer_ms_per_frame(length_m: float) -> float:
-    _, truth, loop = _setup(length_m, False)
-    with tempfile.TemporaryDirectory() as tmp:
-        writer = open_scan_file(Path(tmp) / "scan.h5", truth, {}, overwrite=True)
-        append = _Timed(writer.append_frame)
-        rows = _Timed(writer.append_control_rows)
-        writer.append_frame, writer.append_control_rows = append, rows
-        result = scan_to_file(loop, writer)
-    return (append.seconds + rows.seconds) / max(1, result.n_frames) * 1e3
+            "realtime_factor_cpu": sim / cpu, "frames": result.n_frames, "stop_reason": result.stop_reason,
+            "breakdown_ms_per_sim_s": {k: round(v / sim * 1e3, 2) for k, v in seconds.items()},
+            "storage_ms_per_frame": round(seconds["storage"] / max(1, result.n_frames) * 1e3, 3)}
 
 
 def run(repeat: int | None = None, quick: bool = False) -> dict:
     repeat = repeat or (1 if quick else 3)
     length = 0.015 if quick else 0.04
-    note(f"warm-up scan (numba caches, {length * 1e3:.0f} mm)")
+    note("warm-up scan (numba caches, 10 mm)")
     _one_run(0.01)
     runs = []
     for i in range(repeat):
         runs.append(_one_run(length))
         note(f"run {i + 1}/{repeat}: {runs[-1]['simulated_s']} s simulated in {runs[-1]['wall_s']} s "
-             f"(x{runs[-1]['realtime_factor']:.2f})")
+             f"(x{runs[-1]['realtime_factor']:.2f}; CPU x{runs[-1]['realtime_factor_cpu']:.2f})")
     note("baseline: the same loop with the reference (spsolve) confidence map")
     baseline = _one_run(length, reference_confidence=True)
     note(f"baseline: x{baseline['realtime_factor']:.2f}")
-    note("scan.h5 writer cost")
-    writer_ms = _writer_ms_per_frame(0.01 if quick else 0.02)
     median = statistics.median(r["realtime_factor"] for r in runs)
     best = max(runs, key=lambda r: r["realtime_factor"])
     return {
         "what": f"full closed loop, {length * 1e3:.0f} mm of the paper phantom's tilting section, path 1, PD servo: "
-                "1 kHz physics + contact, 5 ms SAIP, 24 Hz ultrasound + confidence + servo (one core)",
+                "1 kHz physics + contact, 5 ms SAIP, 24 Hz ultrasound + confidence + servo, scan.h5 written "
+                "(one core)",
         "realtime_factor": round(median, 3),
+        "realtime_factor_cpu": round(statistics.median(r["realtime_factor_cpu"] for r in runs), 3),
         "best_realtime_factor": round(best["realtime_factor"], 3),
         "simulated_s": runs[0]["simulated_s"],
         "frames": runs[0]["frames"],
         "breakdown_ms_per_sim_s": best["breakdown_ms_per_sim_s"],
+        "storage_ms_per_frame": best["storage_ms_per_frame"],
         "baseline": "same loop, confidence maps by MONAI UltrasoundConfidenceMap (scipy spsolve per frame)",
         "baseline_realtime_factor": round(baseline["realtime_factor"], 3),
         "baseline_breakdown_ms_per_sim_s": baseline["breakdown_ms_per_sim_s"],
         "speedup": round(median / baseline["realtime_factor"], 2),
-        "writer_ms_per_frame": round(writer_ms, 2),
         "target_realtime_factor": 10.0,
     }
