@@ -13,9 +13,13 @@ Three rates, one simulated clock:
 
 The loop talks to the robot through the FRI-like interface (read joints, command torques for one
 period), the controller and the robot model (forward kinematics), and to the scanner through an image
-source, as it would on hardware; only the simulated scanner and the faults read simulation truth. Safety stops (lift off and retract): the
-image feed is not live for longer than ``image_timeout_s``; or, with the servo on, contact is lost for
-longer than ``contact_timeout_s`` while the servo is already at its deviation bound.
+source, as it would on hardware; only the simulated scanner and the faults read simulation truth. The SCAN
+reference waits while the measured probe trails the command too far (:class:`ReferencePacer`), so the
+loop runs on two clocks: the reference's (the pre-sampled ``ticks``) and the robot's (``t``, ahead by
+the time the reference waited). Safety stops (lift off and retract): the image feed is not live for
+longer than ``image_timeout_s``; or, with the servo on, contact is lost for longer than
+``contact_timeout_s`` while the servo is already at its deviation bound; or the reference has waited
+longer than ``hold_timeout_s`` without the robot catching up.
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ from acquisition.probe import ProbeParams
 from acquisition.servo import ServoParams, VisualServo, planar_parameters
 from acquisition.servo_features import FEATURE_NAMES, servo_features, top_section_rows
 from acquisition.surface_feedforward import SurfaceFeedforward
-from acquisition.trajectory import SERVO_ACTIVE, ExitTrajectory, MultiPassTrajectory, Phase, ScanTrajectory
+from acquisition.trajectory import (SERVO_ACTIVE, ExitTrajectory, MultiPassTrajectory, Phase, ReferencePacer,
+                                    ScanTrajectory)
 from pipeline import se3
 from pipeline.params import param
 
@@ -132,6 +137,7 @@ class ClosedLoopScan:
         self.rng = rng
         self.feedforward = feedforward
         self.servo = VisualServo(servo_params, probe)
+        self.pacer = ReferencePacer(trajectory.params, session.control_period_s)
         self.top_rows = top_section_rows(probe, servo_params.top_section_depth_m)
 
     def run(self, on_frame=None, on_control=None, max_duration_s: float | None = None) -> ScanResult:
@@ -143,7 +149,7 @@ class ClosedLoopScan:
         image_period = 1.0 / p.image_rate_hz
         ticks = np.arange(0.0, self.trajectory.duration_s + p.final_hold_s + period / 2, period)
         phases, refs, s_ref = self.trajectory.sample(ticks)
-        limit = ticks[-1] if max_duration_s is None else min(max_duration_s, ticks[-1])
+        limit = np.inf if max_duration_s is None else max_duration_s   # on the robot's clock
         self._stop_reason = "completed"
         self._last_frame_t = None
         self._last_live_t = 0.0
@@ -154,9 +160,11 @@ class ClosedLoopScan:
         n_frames = 0
         next_image = 0.0
         phantom_now = self.base_T_phantom0
-        k = 0
-        while k < len(ticks) and ticks[k] <= limit + 1e-9:
-            t = ticks[k]
+        k = 0          # index of the reference (its clock: ticks[k])
+        waited = 0     # control periods the reference has waited for the robot
+        self._held = False
+        while k < len(ticks) and ticks[k] + waited * period <= limit + 1e-9:
+            t = ticks[k] + waited * period
             phase = Phase(int(phases[k]))
             shifted = self.faults.phantom_offset(t) @ self.base_T_phantom0
             if not np.array_equal(shifted, phantom_now):
@@ -169,6 +177,8 @@ class ClosedLoopScan:
             ref_T_adj = self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4)
             base_T_vs = base_T_ref @ ref_T_adj
             tau = controller.step(measurement.q, base_T_vs, t)
+            self._held = (phase == Phase.SCAN and self._stop_reason == "completed"
+                          and self.pacer.hold(controller.state.base_T_probe, base_T_vs))
             if on_control is not None:
                 on_control(session.control_row(measurement, base_T_vs))
             if t + 1e-9 >= next_image and phase in RECORDED_PHASES:
@@ -185,14 +195,18 @@ class ClosedLoopScan:
                         exit_ = ExitTrajectory(base_T_vs, self.trajectory.base_T_start, t, self.trajectory.params)
                         tail = np.arange(t + period, exit_.end_s + p.final_hold_s + period / 2, period)
                         new_phases, new_refs, _ = exit_.sample(tail)
-                        ticks = np.concatenate([ticks[:k + 1], tail])
+                        ticks = np.concatenate([ticks[:k + 1], tail - waited * period])
                         phases = np.concatenate([phases[:k + 1], new_phases])
                         refs = np.concatenate([refs[:k + 1], new_refs])
                         s_ref = np.concatenate([s_ref[:k + 1], np.full(len(tail), s_ref[k])])
                         self.servo.reset()
-                        limit = ticks[-1]
+                        limit = tail[-1]
+                        self._held = False
             fri.command(tau)
-            k += 1
+            if self._held:
+                waited += 1
+            else:
+                k += 1
         return ScanResult(stop_reason=self._stop_reason, n_frames=n_frames, duration_s=float(fri.time_s),
                           summary={name: np.asarray(v, float) for name, v in self._summary.items()})
 
@@ -215,6 +229,8 @@ class ClosedLoopScan:
         self._lost_since = (self._lost_since if self._lost_since is not None else t) if lost else None
         if self.servo_params.enabled and self._lost_since is not None and t - self._lost_since > p.contact_timeout_s:
             return "contact lost (servo at its bound)"
+        if self.pacer.timed_out:
+            return "robot cannot follow the reference (held too long)"
         return None
 
     def _image(self, t, phase, s_m, q, base_T_ref, base_T_vs, phantom_now) -> dict:
@@ -236,7 +252,8 @@ class ClosedLoopScan:
         limited = False
         if self.servo_params.enabled and phase in SERVO_ACTIVE and src.valid:
             dt = t - self._last_frame_t if self._last_frame_t is not None else 1.0 / p.image_rate_hz
-            ff = self.feedforward.rate(s_m, phase == Phase.SCAN) if self.feedforward is not None else (0.0, 0.0)
+            moving = phase == Phase.SCAN and not self._held
+            ff = self.feedforward.rate(s_m, moving) if self.feedforward is not None else (0.0, 0.0)
             # how far the measured probe (forward kinematics, no tracking noise) trails the command
             _, lag_z, lag_theta = planar_parameters(se3.inv(session.forward_kinematics(q)) @ base_T_vs)
             step = self.servo.step(f, dt, ff, tracking_lag=(lag_z, lag_theta))

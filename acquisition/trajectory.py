@@ -6,7 +6,8 @@ Phases, in order (:class:`Phase`)::
     DESCEND   hover -> waypoint 0 at ``descend_speed_m_s``
     SETTLE    hold waypoint 0 for ``settle_s`` (the servo finds contact)
     SCAN      the reference advances along the path at ``scan_speed_m_s``, slower where the plan turns
-              faster than ``max_rotation_rate_rad_s`` at that speed (:func:`scan_timing`)
+              faster than ``max_rotation_rate_rad_s`` at that speed (:func:`scan_timing`), and waits
+              while the robot trails it too far (:class:`ReferencePacer`)
     LIFT      back along the probe axis by ``lift_height_m`` from the last waypoint
     RETRACT   lifted pose -> start pose
     DONE      hold the start pose
@@ -41,6 +42,12 @@ class TrajectoryParams:
     max_rotation_rate_rad_s: float = param(
         0.25, lo=0.01, hi=10.0,
         doc="the reference turns no faster than this: it slows below the scan speed where the plan turns sharply, rad/s")
+    hold_lag_m: float = param(0.008, lo=1e-4, hi=0.1,
+                              doc="the SCAN reference waits while the probe trails it across its axis by more, m")
+    hold_lag_rad: float = param(0.06, lo=1e-3, hi=1.0,
+                                doc="the SCAN reference waits while the probe trails it in rotation by more, rad")
+    hold_timeout_s: float = param(3.0, lo=0.1, hi=60.0,
+                                  doc="a reference held this long without the robot catching up stops the scan, s")
     approach_height_m: float = param(0.015, lo=0.0, hi=0.3, doc="hover distance before the first waypoint, m")
     approach_duration_s: float = param(1.5, lo=0.1, hi=60.0, doc="time from the start pose to the hover pose, s")
     descend_speed_m_s: float = param(0.015, lo=1e-3, hi=0.2, doc="speed of the descent to contact, m/s")
@@ -274,6 +281,53 @@ def _blend_segments(t: np.ndarray, phases: np.ndarray, poses: np.ndarray, segmen
             duration = durations[phase]
             u = (t[sel] - starts[phase]) / duration if duration > 0 else np.ones(int(sel.sum()))
             poses[sel] = se3.interpolate(np.stack([a_T, b_T]), np.array([0.0, 1.0]), minimum_jerk(u))
+
+
+class ReferencePacer:
+    """Holds the SCAN reference while the robot trails it too far: the reference waits for the robot.
+
+    The lag is the commanded probe pose seen from the measured one: its translation across the probe
+    axis (x, y; along z the probe presses into the skin on purpose, and the servo's anti-windup bounds
+    that) and its rotation angle. The reference stops once either exceeds ``hold_lag_m`` /
+    ``hold_lag_rad`` and moves on when both are back below half of that. The bounds keep the SAIP spring
+    at full stiffness: at 8 mm and 0.06 rad the spring holds 0.5 * 1000 * 0.008^2 + 50 (1 - cos 0.06) =
+    0.12 J, with the kinetic energy of the fastest reference turn (<= 0.047 J, see
+    :class:`acquisition.saip.SaipParams`) below Emax = 0.2 J, so lambda stays 1 while the reference moves.
+    Nominal scans of the paper phantom trail by at most ~5 mm / 2 deg and are never held.
+
+    Parameters
+    ----------
+    params : the bounds and the hold timeout.
+    period_s : how often :meth:`hold` is called (the control period), s.
+    """
+
+    def __init__(self, params: TrajectoryParams, period_s: float):
+        self.params = params
+        self.period_s = period_s
+        self.holding = False
+        self.held_s = 0.0     # how long the reference has waited without the robot catching up, s
+
+    def lag(self, base_T_measured: np.ndarray, base_T_commanded: np.ndarray) -> tuple[float, float]:
+        """(across-axis translation m, rotation angle rad) of the commanded pose from the measured one."""
+        d = se3.inv(base_T_measured) @ base_T_commanded
+        angle = float(np.arccos(np.clip((np.trace(d[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+        return float(np.hypot(d[0, 3], d[1, 3])), angle
+
+    def hold(self, base_T_measured: np.ndarray, base_T_commanded: np.ndarray) -> bool:
+        """Whether the reference waits this period, from the measured and commanded probe poses (4, 4)."""
+        p = self.params
+        across, angle = self.lag(base_T_measured, base_T_commanded)
+        if self.holding:
+            self.holding = across > 0.5 * p.hold_lag_m or angle > 0.5 * p.hold_lag_rad
+        else:
+            self.holding = across > p.hold_lag_m or angle > p.hold_lag_rad
+        self.held_s = self.held_s + self.period_s if self.holding else 0.0
+        return self.holding
+
+    @property
+    def timed_out(self) -> bool:
+        """The reference has waited longer than ``hold_timeout_s``: the robot cannot follow."""
+        return self.held_s > self.params.hold_timeout_s
 
 
 class ExitTrajectory:

@@ -138,7 +138,7 @@ def test_black_frames_stop_the_scan_safely(world):
     assert result.stop_reason == "image feed lost"
     assert frames[-1]["phase"] == Phase.LIFT and control[-1]["time"] > frames[-1]["time"]
     assert loop.session.contact_force_n() == 0.0     # lifted off and retracted
-    stopped = frames[-1]["ground_truth/base_T_probe"]
+    stopped = [f for f in frames if f["phase"] == Phase.SCAN][-1]["ground_truth/base_T_probe"]   # where it stopped
     backed_off = (stopped[:3, 3] - loop.session.true_probe_pose()[:3, 3]) @ stopped[:3, 2]
     assert backed_off > loop.trajectory.params.lift_height_m
     _limits_held(control, loop)

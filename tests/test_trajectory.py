@@ -160,3 +160,25 @@ def test_scan_slows_where_the_plan_turns_faster_than_the_rotation_limit():
     # without the limit it is the plain scan speed
     fast = ScanTrajectory(poses, s, poses[0], replace(params, max_rotation_rate_rad_s=10.0))
     assert fast.durations[Phase.SCAN] == pytest.approx(2.0)
+
+
+def test_pacer_holds_beyond_the_lag_bound_and_resumes_below_half_of_it():
+    from acquisition.trajectory import ReferencePacer
+
+    params = TrajectoryParams(hold_lag_m=0.008, hold_lag_rad=0.06, hold_timeout_s=0.02)
+    pacer = ReferencePacer(params, period_s=0.005)
+    measured = se3.make(se3.rotation_about([0, 0, 1], 0.3), (0.5, 0.1, 0.8))
+
+    def commanded(across_m=0.0, along_z_m=0.0, angle_rad=0.0):
+        return measured @ se3.make(se3.rotation_about([1, 0, 0], angle_rad), (across_m * 0.6, across_m * 0.8, along_z_m))
+
+    assert pacer.lag(measured, commanded(0.005, 0.02, 0.03)) == pytest.approx((0.005, 0.03))
+    assert not pacer.hold(measured, commanded(along_z_m=0.03))       # pressing along the axis is no lag
+    assert not pacer.hold(measured, commanded(0.0079, angle_rad=0.059))
+    assert pacer.hold(measured, commanded(0.0081))                     # beyond the translation bound
+    assert pacer.hold(measured, commanded(0.005))                      # still above half of it: keeps waiting
+    assert not pacer.hold(measured, commanded(0.0039, angle_rad=0.029)) and pacer.held_s == 0.0
+    assert pacer.hold(measured, commanded(angle_rad=0.061))            # beyond the rotation bound
+    for _ in range(4):
+        pacer.hold(measured, commanded(angle_rad=0.061))
+    assert pacer.held_s == pytest.approx(0.025) and pacer.timed_out
