@@ -106,3 +106,12 @@ def test_log_tissue_writes_the_mesh_labels_and_landmarks(tmp_path):
                              text=True, check=True).stdout
     for entity in ("/world/phantom/surface", "/world/phantom/labels", "/world/phantom/landmarks"):
         assert entity in printed
+
+
+def test_default_config_is_the_breast_mri_job():
+    config = load_config()
+    assert config.tissue.kind == "breast_mri"
+    assert config.plan.path == "radial" and config.plan.drop_unreachable
+    # a hand calibration's error, and no IK solution inside the SAIP joint-limit springs' zone
+    assert config.placement.calibration_error_mm >= 2.0 and config.placement.calibration_error_deg >= 1.0
+    assert config.reachability.limit_margin_rad > config.saip.joint_limit_margin_rad

@@ -19,7 +19,7 @@ from acquisition.paper_phantom import build_paper_phantom
 from acquisition.placement import true_base_T_phantom
 from acquisition.probe import ProbeParams
 from acquisition.ultrasound import UltrasoundSimulator
-from pipeline.config import load_config
+from pipeline.config import PHANTOM_CONFIG, load_config
 from pipeline.contact_gallery import contact_gallery, gallery_mosaic, log_contact_gallery, paper_phantom_cases
 from pipeline.progress import say
 from pipeline.recording import stage_recording
@@ -28,7 +28,8 @@ HELP = "image the paper phantom with full, partial and no contact, beside confid
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, default=None, help="run config TOML (default: built-in)")
+    parser.add_argument("--config", type=Path, default=PHANTOM_CONFIG,
+                        help="run config TOML (default: data/configs/phantom.toml, the paper's phantom)")
     parser.add_argument("--out", type=Path, required=True, help="output folder (gets gallery/*.png and run.rrd)")
 
 
