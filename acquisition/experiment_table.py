@@ -4,7 +4,8 @@ A *summary* is what one scan contributes, over its SCAN-phase frames (arrays of 
 ``s_m`` arc length of the reference, ``c_mean`` mean confidence of the top section (eq. 3),
 ``adj_z_m`` / ``adj_theta_rad`` the accumulated servo adjustment, ``force_n`` contact normal force,
 ``indentation_m`` mean indentation of the lines in contact (0 when none), ``contact`` fraction of the
-aperture coupled; plus its ``path`` (1-4), ``mode`` (one of :data:`MODES`) and ``repetition``.
+aperture coupled, ``lag_m`` / ``lag_rad`` how far the true probe trails the commanded pose (translation,
+rotation angle); plus its ``path`` (1-4), ``mode`` (one of :data:`MODES`) and ``repetition``.
 
 Table entries average over every frame of every repetition (the paper's "average mean confidence over
 all frames"); maxima are over all of them; ``difference_pct`` is (with - without) / without · 100 of the
@@ -22,7 +23,8 @@ from acquisition.planning import VARIANTS
 
 # "without": no servo; "with": the paper's PD servo; "with_pd_ff": PD + planned-surface feed-forward.
 MODES = ("without", "with", "with_pd_ff")
-SUMMARY_FIELDS = ("s_m", "c_mean", "adj_z_m", "adj_theta_rad", "force_n", "indentation_m", "contact")
+SUMMARY_FIELDS = ("s_m", "c_mean", "adj_z_m", "adj_theta_rad", "force_n", "indentation_m", "contact", "lag_m",
+                  "lag_rad")
 # A frame "has contact" when at least this share of the aperture is coupled.
 CONTACT_FRACTION = 0.5
 
@@ -36,6 +38,8 @@ def _stats(runs: list[dict]) -> dict:
         "indentation_mean_mm": float(np.mean(cat["indentation_m"]) * 1e3),
         "indentation_max_mm": float(np.max(cat["indentation_m"]) * 1e3),
         "contact_frames_pct": float(np.mean(cat["contact"] >= CONTACT_FRACTION) * 100),
+        "lag_max_mm": float(np.max(cat["lag_m"]) * 1e3),
+        "lag_max_deg": float(np.degrees(np.max(cat["lag_rad"]))),
         "frames": int(len(cat["c_mean"])),
         "repetitions": len(runs),
     }
@@ -62,8 +66,8 @@ def experiment_table(summaries: list[dict]) -> dict:
 def table_markdown(table: dict) -> str:
     """The table as Markdown, one row per path and controller setting."""
     lines = ["| path | variant | servo | mean confidence | difference % | force mean (N) | force max (N) | "
-             "indentation mean (mm) | indentation max (mm) | frames with contact % |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "indentation mean (mm) | indentation max (mm) | frames with contact % | tracking lag max (mm / deg) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in table["paths"]:
         for key in MODES:
             if key not in p:
@@ -73,7 +77,8 @@ def table_markdown(table: dict) -> str:
             diff_text = f"{diff:+.1f}" if diff is not None else ""
             lines.append(f"| {p['path']} | {p['variant']} | {key} | {r['mean_confidence']:.3f} | {diff_text} | "
                          f"{r['force_mean_n']:.2f} | {r['force_max_n']:.2f} | {r['indentation_mean_mm']:.2f} | "
-                         f"{r['indentation_max_mm']:.2f} | {r['contact_frames_pct']:.0f} |")
+                         f"{r['indentation_max_mm']:.2f} | {r['contact_frames_pct']:.0f} | "
+                         f"{r['lag_max_mm']:.1f} / {r['lag_max_deg']:.1f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -156,7 +156,7 @@ class ClosedLoopScan:
         self._lost_since = None
         self._measured_pose = None
         self._summary = {name: [] for name in ("s_m", "c_mean", "adj_z_m", "adj_theta_rad", "force_n",
-                                               "indentation_m", "contact")}
+                                               "indentation_m", "contact", "lag_m", "lag_rad")}
         n_frames = 0
         next_image = 0.0
         phantom_now = self.base_T_phantom0
@@ -219,6 +219,10 @@ class ClosedLoopScan:
             s[name].append(float(frame[key]))
         pressed = frame["indentation_m"][frame["coupled"]]
         s["indentation_m"].append(float(np.mean(np.maximum(pressed, 0.0))) if len(pressed) else 0.0)
+        # how far the true probe trails the commanded pose (evaluation only): translation m, angle rad
+        lag_m, lag_rad = se3.distance(frame["ground_truth/base_T_probe"], frame["base_T_vs"])
+        s["lag_m"].append(lag_m)
+        s["lag_rad"].append(lag_rad)
 
     def _stop_check(self, t: float, frame: dict) -> str | None:
         """A reason to stop safely now, or None."""

@@ -12,7 +12,8 @@ def _summary(path, servo, rep, c, force, indent_mm, contact=1.0, n=50):
     s = np.linspace(0, 0.1, n)
     return {"path": path, "mode": "with" if servo else "without", "repetition": rep, "s_m": s, "c_mean": np.full(n, c),
             "adj_z_m": s * 0.01 * rep, "adj_theta_rad": np.zeros(n), "force_n": np.full(n, force),
-            "indentation_m": np.full(n, indent_mm * 1e-3), "contact": np.full(n, contact)}
+            "indentation_m": np.full(n, indent_mm * 1e-3), "contact": np.full(n, contact),
+            "lag_m": np.linspace(0.0, 0.002 + 0.001 * rep, n), "lag_rad": np.full(n, np.radians(1.0 + rep))}
 
 
 def test_table_shape_and_values(tmp_path):
@@ -30,6 +31,7 @@ def test_table_shape_and_values(tmp_path):
     assert entry["without"]["force_max_n"] == pytest.approx(4.0)
     assert entry["with"]["indentation_mean_mm"] == pytest.approx(2.0)
     assert entry["without"]["contact_frames_pct"] == 0 and entry["with"]["contact_frames_pct"] == 100
+    assert entry["with"]["lag_max_mm"] == pytest.approx(3.0) and entry["with"]["lag_max_deg"] == pytest.approx(2.0)
     js, md = write_table(table, tmp_path)
     assert json.loads(js.read_text()) == {"paths": [{"path": 1, "without": entry["without"], "with": entry["with"],
                                                      "difference_pct": entry["difference_pct"]}]}
