@@ -3,17 +3,29 @@
 A sweep is a list of named :class:`Task`\\ s; :func:`run_sweep` runs them and returns one
 :class:`Outcome` per task, in the tasks' order, whether it succeeded or not: a failed task is reported by
 name with its error and the rest of the sweep still completes.
+
+Local worker processes are started fresh (``spawn``) with one thread per numerical library
+(:data:`SINGLE_THREAD_ENV`): the parallelism is the processes. Forked workers would inherit the
+parent's BLAS thread pool, and a multithreaded OpenBLAS turned a closed-loop scan's small LAPACK
+calls into 6x the CPU time (spinning threads) and 6x the wall time on this two-core machine.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
+import multiprocessing
 import os
 import traceback
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from pipeline.progress import say
+
+
+# Thread-count variables of the numerical libraries, set to 1 in local worker processes.
+SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS",
+                     "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
 @dataclass(frozen=True)
@@ -69,7 +81,8 @@ def run_sweep(tasks: list[Task], workers: int | None = None, scheduler: str | No
             outcomes[task.name] = _run_here(task)
             _report(label, outcomes[task.name], len(outcomes), len(tasks))
     else:
-        with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+        with _single_threaded_environment(), cf.ProcessPoolExecutor(
+                max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {pool.submit(_call, t): t.name for t in tasks}
             for future in cf.as_completed(futures):
                 name = futures[future]
@@ -79,6 +92,22 @@ def run_sweep(tasks: list[Task], workers: int | None = None, scheduler: str | No
                     outcomes[name] = Outcome(name, error=_describe(exc))
                 _report(label, outcomes[name], len(outcomes), len(tasks))
     return [outcomes[n] for n in names]
+
+
+@contextlib.contextmanager
+def _single_threaded_environment():
+    """The process environment with :data:`SINGLE_THREAD_ENV` at 1 while inside (spawned workers inherit
+    it), restored afterwards."""
+    saved = {name: os.environ.get(name) for name in SINGLE_THREAD_ENV}
+    os.environ.update({name: "1" for name in SINGLE_THREAD_ENV})
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 def _run_here(task: Task) -> Outcome:

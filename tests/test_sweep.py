@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
-from pipeline.sweep import Task, failures, run_sweep
-from tests.sweep_tasks import square
+from pipeline.sweep import SINGLE_THREAD_ENV, Task, failures, run_sweep
+from tests.sweep_tasks import square, thread_settings
 
 
 def _tasks():
@@ -19,6 +21,14 @@ def test_local_sweep_reports_failures_and_completes(workers):
     assert [o.result for o in outcomes if o.ok] == [9, 16]
     (bad,) = failures(outcomes)
     assert bad.name == "x=-1" and "negative input -1" in bad.error
+
+
+def test_local_workers_run_single_threaded_libraries(monkeypatch):
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "4")
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    outcomes = run_sweep([Task(f"t{i}", thread_settings, {"names": SINGLE_THREAD_ENV}) for i in range(2)], workers=2)
+    assert all(o.result == {name: "1" for name in SINGLE_THREAD_ENV} for o in outcomes)
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "4" and "OMP_NUM_THREADS" not in os.environ   # parent restored
 
 
 def test_sweep_on_a_local_dask_cluster():
