@@ -92,8 +92,8 @@ _SCAN_HIDDEN = ("world/plan/surface", "world/plan/frames", "world/plan/rays", "w
 
 
 def _scene(name: str, eye: rrb.EyeControls3D, contents: list[str], hidden: tuple[str, ...] = (),
-           floor_grid: bool = False) -> rrb.Spatial3DView:
-    return rrb.Spatial3DView(origin=SCENE_ORIGIN, contents=contents, name=name, eye_controls=eye,
+           floor_grid: bool = False, origin: str = SCENE_ORIGIN) -> rrb.Spatial3DView:
+    return rrb.Spatial3DView(origin=origin, contents=contents, name=name, eye_controls=eye,
                              overrides={path: rrb.EntityBehavior(visible=False) for path in hidden},
                              background=[24, 26, 30], line_grid=rrb.LineGrid3D(visible=floor_grid))
 
@@ -127,7 +127,8 @@ def blueprint(active_tab: int = 0) -> rrb.Blueprint:
             row_shares=[2, 1, 1]),
         column_shares=[3, 2], name="scan")
     series = rrb.Grid(*(_plot(entity, title) for entity, title in PLOTS), grid_columns=2, name="time series")
-    plan = _scene("plan (assumed tissue pose)", _CLOSE_EYE, ["/world/plan/**", "/world/phantom/**"])
+    plan = _scene("plan on the assumed tissue pose: path, probe frames, rays", _CLOSE_EYE, ["/world/plan/**"],
+                  origin="world/plan/assumed_phantom")
     volume = _scene("volume: slices through the scanned region (isosurface hidden)", _CLOSE_EYE,
                     ["/world/volume/**", "/world/phantom/**"], ("world/volume/isosurface", "world/volume/bounds"))
     registration = _scene("registration: skin before (red) and after (green), contact points by distance",

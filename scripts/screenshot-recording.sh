@@ -3,9 +3,10 @@
 #
 #   scripts/screenshot-recording.sh RUN_DIR [OUT_PREFIX] [TIME_S]
 #
-# Writes OUT_PREFIX-scan.png (the "scan" tab: 3D scene, image, confidence map, plots) and
-# OUT_PREFIX-series.png (the "time series" tab), with the time cursor at TIME_S seconds of scan time
-# (default: the middle of the scan). OUT_PREFIX defaults to RUN_DIR/recording.
+# Writes OUT_PREFIX.png (the "scan" tab: 3D scene, image, confidence map, plots) and
+# OUT_PREFIX-series.png (the "time series" tab), 1600 x 900, with the time cursor at TIME_S seconds of
+# scan time (default: the middle of the scan). OUT_PREFIX defaults to RUN_DIR/recording. The README's
+# pictures: scripts/screenshot-recording.sh runs/default docs/recording
 #
 # Needs no display or GPU: it runs Rerun's own viewer headless (`rerun --headless`, the viewer of the
 # installed rerun-sdk) on Mesa's software Vulkan driver (lavapipe), and drives it with
@@ -73,9 +74,9 @@ run_dir, prefix, time_s = Path(sys.argv[1]), Path(sys.argv[2]).resolve(), sys.ar
 rrd = (run_dir / "run.rrd").resolve()
 if not rrd.is_file():
     sys.exit(f"{rrd} does not exist; run `rbus run --out {run_dir}` first")
-t = screenshot(rrd, prefix.with_name(prefix.name + "-scan.png"), time_s)
+t = screenshot(rrd, prefix.with_name(prefix.name + ".png"), time_s)
 with tempfile.TemporaryDirectory() as tmp:
     series = merge_run(rrd.parent, Path(tmp) / "series.rrd", blueprint(active_tab=1))
     screenshot(series, prefix.with_name(prefix.name + "-series.png"), str(t))
-print(f"{prefix}-scan.png, {prefix}-series.png at time {t:.1f} s")
+print(f"{prefix}.png, {prefix}-series.png at time {t:.1f} s")
 EOF

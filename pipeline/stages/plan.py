@@ -141,6 +141,9 @@ def log_plan(rec: rr.RecordingStream, plan: Plan) -> None:
     """Log the surface at its assumed pose, the path (one line strip per pass), the predefined path and the
     rays cast from it, every waypoint's frame as axes (x red, y green, z blue) and the reference probe
     frame per waypoint on the ``waypoint`` timeline."""
+    # the assumed tissue pose as a frame: the plan view looks from it, also in a run that has no scan
+    rec.log("world/plan/assumed_phantom", rr.Transform3D(translation=plan.base_T_phantom[:3, 3],
+                                                         mat3x3=plan.base_T_phantom[:3, :3]), static=True)
     vertices = se3.apply(plan.base_T_phantom, plan.surface_vertices_m)
     rec.log("world/plan/surface", rr.Mesh3D(vertex_positions=vertices, triangle_indices=plan.surface_faces,
                                             albedo_factor=[230, 190, 160, 160]), static=True)
