@@ -3,8 +3,8 @@
 The project's :class:`acquisition.confidence.ConfidenceMapper` (sparse Cholesky on a nested-dissection
 layout computed once per shape, :mod:`acquisition.grid_cholesky`) against MONAI's
 ``UltrasoundConfidenceMap`` (mode "B", sink mode "all": the same system assembled and solved with
-``scipy.sparse.linalg.spsolve``), in the same process, on one core, frame by frame alternating with
-nothing else. Frames: the simulator (:mod:`acquisition.ultrasound`) imaging the paper phantom while the
+``scipy.sparse.linalg.spsolve``), in the same process, on one core.
+Frames: the simulator (:mod:`acquisition.ultrasound`) imaging the paper phantom while the
 probe slides 0.4 mm per frame (10 mm/s at the paper's 24 Hz) and tilts off the skin, so the sequence
 runs from full to partial contact. Reported at 145 x 100 (the paper's size) and 512 x 512: per-frame
 medians over the sequence of both, in wall-clock time and in CPU time of the calling thread (which
