@@ -71,9 +71,19 @@ class MujocoRobot:
         self.period_s = period_s
         self.steps_per_period = steps
         self.contact_model = contact
-        self.contact: ContactState | None = None   # ground truth: the contact at the last physics step
+        self._contact: ContactState | None = None
+        self._contact_pending = False              # the last period's contact state is not built yet
         self._tau_ext = np.zeros(scene.model.nv)   # J^T of the contact wrench (applied at the last step)
         self._velocity = np.zeros(6)
+
+    @property
+    def contact(self) -> ContactState | None:
+        """Ground truth: the contact at the last physics step (None before the first period or without a
+        contact model); built when first asked for after a period (the loop needs it per frame only)."""
+        if self._contact_pending:
+            self._contact = self.contact_model.last_state()
+            self._contact_pending = False
+        return self._contact
 
     @property
     def time_s(self) -> float:
@@ -102,10 +112,9 @@ class MujocoRobot:
                 wrench[:] = contact.wrench_in_base(R, p, omega, velocity, base_R_phantom, base_p_phantom)
             mujoco.mj_step(m, d)
         if self.contact_model is not None:
-            self.contact = self.contact_model.last_state()
+            self._contact_pending = True
             self._tau_ext[:] = 0.0
-            mujoco.mj_applyFT(m, d, d.xfrc_applied[body, :3].copy(), d.xfrc_applied[body, 3:].copy(),
-                              d.xpos[body].copy(), body, self._tau_ext)
+            mujoco.mj_applyFT(m, d, wrench[:3], wrench[3:], p, body, self._tau_ext)
 
     def flange_force_torque(self) -> np.ndarray:
         """The flange force/torque sensor: contact (f, m) on the probe in flange coordinates, (6,)."""

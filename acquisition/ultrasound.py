@@ -31,6 +31,7 @@ per frame the work is one numba pass over the lines plus OpenCV filtering.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import cv2
@@ -48,6 +49,8 @@ from pipeline.params import param
 
 AIR, GEL, BONE = LABEL["air"], LABEL["gel"], LABEL["bone"]
 SKIN_SMOOTHING_VOXELS = 0.8  # Gaussian sigma of the smoothed skin indicator, voxels
+OCCUPANCY_PAD = int(math.ceil(3.0 * SKIN_SMOOTHING_VOXELS))   # air voxels around the smoothed indicator
+_SMOOTHED: dict[int, tuple[weakref.ref, np.ndarray]] = {}     # id(labels) -> (labels, its smoothed indicator)
 
 
 class UltrasoundError(ValueError):
@@ -90,6 +93,24 @@ class SimulatedFrame:
     indentation_m: np.ndarray   # (columns,) face point depth below the undeformed skin (< 0: gap), m
     stress_pa: np.ndarray       # (columns,) compressive stress of each line's tissue column, Pa (times the
                                 # line's face area: the contact force the compression implies)
+
+
+def smoothed_occupancy(labels: np.ndarray) -> np.ndarray:
+    """The skin for geometric indentation: the tissue indicator of ``labels`` (Z, Y, X) smoothed over
+    about a voxel, uint8 (255 = tissue), so its 0.5 level is a smooth surface instead of the voxel
+    staircase (exact for a plane). Padded with ``OCCUPANCY_PAD`` voxels of air on every side, so that
+    tissue touching the volume's border is smoothed against air too. Computed once per labels array
+    (0.3 s; the scans of an experiment share their tissue model) and read-only."""
+    cached = _SMOOTHED.get(id(labels))
+    if cached is not None and cached[0]() is labels:
+        return cached[1]
+    tissue_indicator = gaussian_filter(np.pad((np.asarray(labels) != AIR).astype(np.float32), OCCUPANCY_PAD),
+                                       SKIN_SMOOTHING_VOXELS, mode="constant")
+    volume = np.rint(tissue_indicator * 255.0).astype(np.uint8)
+    volume.flags.writeable = False
+    _SMOOTHED.clear()   # one tissue at a time
+    _SMOOTHED[id(labels)] = (weakref.ref(labels), volume)
+    return volume
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
@@ -322,14 +343,8 @@ class UltrasoundSimulator:
         self.labels = np.ascontiguousarray(tissue.labels)
         self.origin = np.asarray(tissue.origin_m, np.float64)
         self.inv_spacing = 1.0 / np.asarray(tissue.spacing_m, np.float64)
-        # The skin for geometric indentation: the tissue indicator smoothed over about a voxel, so its
-        # 0.5 level is a smooth surface instead of the voxel staircase (exact for a plane).
-        # Padded with air so that tissue touching the volume's border is smoothed against air too.
-        pad = int(math.ceil(3.0 * SKIN_SMOOTHING_VOXELS))
-        tissue_indicator = gaussian_filter(np.pad((self.labels != AIR).astype(np.float32), pad),
-                                           SKIN_SMOOTHING_VOXELS, mode="constant")
-        self.occupancy_volume = np.rint(tissue_indicator * 255.0).astype(np.uint8)
-        self.occupancy_origin = self.origin - pad * np.asarray(tissue.spacing_m, np.float64)
+        self.occupancy_volume = smoothed_occupancy(tissue.labels)
+        self.occupancy_origin = self.origin - OCCUPANCY_PAD * np.asarray(tissue.spacing_m, np.float64)
         # How far below a contact model's skin point the voxelised tissue may start and still couple.
         self.surface_tolerance_m = p.gel_gap_m + float(np.max(tissue.spacing_m))
         self.surface_step_m = 0.5 * float(np.min(tissue.spacing_m))

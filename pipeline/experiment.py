@@ -17,6 +17,7 @@ two servos side by side) and ``runs.json`` (per-scan stop reasons and frame coun
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import zlib
 from dataclasses import dataclass
@@ -37,6 +38,8 @@ from pipeline.store.plan import read_plan, write_plan
 from pipeline.sweep import Task, failures, run_sweep
 
 if TYPE_CHECKING:
+    from acquisition.tissue import TissueModel
+    from acquisition.tissue_models import TissueParams
     from pipeline.config import RunConfig
 
 CONTROLLER = {"without": None, "with": "pd", "with_pd_ff": "pd_ff"}
@@ -79,6 +82,13 @@ def _plans(config: "RunConfig", tissue, out_dir: Path, params: ExperimentParams)
     return files
 
 
+@functools.lru_cache(maxsize=1)
+def _tissue_model(params: "TissueParams", seed: int) -> "TissueModel":
+    """The tissue model, loaded once per worker process: its scans share it (and the simulator's
+    preparation of it, :func:`acquisition.ultrasound.smoothed_occupancy`)."""
+    return load_tissue_model(params, seed)
+
+
 def scan_one(config: "RunConfig", plan_file: str, path: int, mode: str, repetition: int, placement_mm: float,
              placement_deg: float, scan_file: str | None) -> dict:
     """One scan of the experiment (runs in a worker process); returns its summary."""
@@ -89,7 +99,7 @@ def scan_one(config: "RunConfig", plan_file: str, path: int, mode: str, repetiti
                                 controller=controller or config.servo.controller)
     config = dataclasses.replace(config, servo=servo)
     plan = read_plan(plan_file, with_ground_truth=True)
-    tissue = load_tissue_model(config)
+    tissue = _tissue_model(config.tissue, config.seed)
     rng = np.random.default_rng([config.seed, _PLACEMENT_STREAM, repetition])
     placed = plan.true_base_T_phantom @ se3.random_perturbation(rng, placement_mm * 1e-3, np.deg2rad(placement_deg))
     loop = prepare(config, plan, tissue, placed, seed=config.seed * 1000 + repetition)
