@@ -68,7 +68,8 @@ def test_an_indefinite_matrix_is_refused():
         cholesky.solve(diagonal, conductances, np.ones(shape))
     diagonal += 1.0 + 1e-3  # the same layout then solves a good matrix
     expected = sla.spsolve(sparse_matrix(diagonal, conductances), np.ones(shape[0] * shape[1])).reshape(shape)
-    assert np.abs(cholesky.solve(diagonal, conductances, np.ones(shape)) - expected).max() <= 1e-9 * np.abs(expected).max()
+    x = cholesky.solve(diagonal, conductances, np.ones(shape))
+    assert np.abs(x - expected).max() <= 1e-9 * np.abs(expected).max()
 
 
 def test_an_empty_grid_is_refused():
