@@ -99,7 +99,9 @@ def _scene(name: str, eye: rrb.EyeControls3D, contents: list[str], hidden: tuple
 
 
 def _plot(entity: str, title: str) -> rrb.TimeSeriesView:
-    return rrb.TimeSeriesView(origin=f"plots/{entity}", name=title, plot_legend=rrb.Corner2D.LeftTop)
+    """A time series whose time axis zooms and pans together with every other plot's."""
+    return rrb.TimeSeriesView(origin=f"plots/{entity}", name=title, plot_legend=rrb.Corner2D.LeftTop,
+                              axis_x=rrb.TimeAxis(link="LinkToGlobal"))
 
 
 def blueprint(active_tab: int = 0) -> rrb.Blueprint:
