@@ -25,11 +25,13 @@ from pipeline.params import to_dict  # noqa: E402
 from pipeline import se3  # noqa: E402
 from pipeline.store.plan import read_plan  # noqa: E402
 from pipeline.store.scan import Scan, read_scan  # noqa: E402
+from registration.report import read_registered_pose  # noqa: E402
 
 REPORT_FILE = "report.md"
 CONFIG_FILE = "config.json"
 FIGURE_DIR = "figures"
 MANIFEST_DIR = ".rbus"
+RECALIBRATION_STAGES = ("replan", "rescan")  # the stages `rbus run --recalibrate` adds
 # Distributions whose versions the report lists (import name differs for some: pin is pinocchio).
 PACKAGES = ("rbus", "numpy", "scipy", "h5py", "mujoco", "pin", "open3d", "rerun-sdk", "trimesh",
             "opencv-python-headless", "scikit-image", "matplotlib")
@@ -56,12 +58,13 @@ def write_report(out_dir: str | Path, config=None) -> Path:
     figures = summary.summarize(loaded)
     config_doc, config_source = _run_config(out_dir, loaded["scan"])
     lines = ["# rbus run report", "", f"Run folder: `{out_dir}`", ""]
-    lines += _what_ran(out_dir, config_doc, config_source)
+    stale = _stale_recalibration(out_dir)
+    lines += _what_ran(out_dir, config_doc, config_source, skip=RECALIBRATION_STAGES if stale else ())
     lines += _plan_section(loaded["plan"], figures["plan"], figures_dir)
     lines += _scan_section(loaded["scan"], figures["scan"], figures_dir)
     lines += _reconstruct_section(loaded["reconstruct"], figures["reconstruct"], figures_dir)
     lines += _register_section(out_dir, loaded["register"], figures["register"])
-    lines += _recalibration_section(out_dir, figures["scan"])
+    lines += _recalibration_section(out_dir, figures["scan"], stale)
     path = out_dir / REPORT_FILE
     tmp = path.with_name(path.name + ".partial")
     tmp.write_text("\n".join(lines) + "\n")
@@ -114,9 +117,9 @@ def _manifests(out_dir: Path) -> list[dict]:
                                         str(m.get("stage"))))
 
 
-def _what_ran(out_dir: Path, config_doc: dict | None, config_source: str) -> list[str]:
+def _what_ran(out_dir: Path, config_doc: dict | None, config_source: str, skip: tuple[str, ...] = ()) -> list[str]:
     lines = ["## What ran", ""]
-    manifests = _manifests(out_dir)
+    manifests = [m for m in _manifests(out_dir) if m.get("stage") not in skip]
     if manifests:
         lines += ["| stage | seconds | outputs |", "|---|---|---|"]
         lines += [f"| {m.get('stage', '?')} | {m.get('seconds', float('nan')):.1f} | "
@@ -343,12 +346,36 @@ def _volume_figure(volume, path: Path) -> Path:
     return path
 
 
-def _recalibration_section(out_dir: Path, before: dict | None) -> list[str]:
+def _stale_recalibration(out_dir: Path) -> str | None:
+    """Why ``DIR/recalibrated/`` does not belong to the current registration, or None when it does (or
+    is absent): its plan must have been made on the pose that ``registration.json`` now holds."""
+    replan = out_dir / summary.RECALIBRATED_DIR / summary.PLAN_FILE
+    registration = out_dir / summary.STAGE_FILES["register"]
+    if not replan.is_file():
+        return None
+    if not registration.is_file():
+        return f"there is no `{registration.name}` it could have come from"
+    try:
+        registered = read_registered_pose(registration)
+    except ValueError as exc:
+        return f"the current registration is not usable ({exc})"
+    translation, rotation = se3.distance(read_plan(replan).base_T_phantom, registered)
+    if translation > 1e-9 or rotation > 1e-9:
+        return (f"its plan was made on a pose {translation * 1e3:.2f} mm / {np.degrees(rotation):.2f} deg from "
+                f"the one `{registration.name}` now holds (an earlier registration)")
+    return None
+
+
+def _recalibration_section(out_dir: Path, before: dict | None, stale: str | None) -> list[str]:
     """Before/after of ``rbus run --recalibrate``: the scan on the assumed pose against the scan re-planned
-    on the registered pose (``DIR/recalibrated/``); nothing when no re-scan was made."""
+    on the registered pose (``DIR/recalibrated/``); nothing when no re-scan was made, a note when the
+    re-scan is from an earlier registration."""
     rescan = out_dir / summary.RECALIBRATED_DIR / summary.SCAN_FILE
     if not rescan.is_file() or before is None:
         return []
+    if stale:
+        return ["## Recalibration", "", f"`{summary.RECALIBRATED_DIR}/` is not compared: {stale}. "
+                "`rbus run --recalibrate` redoes it on the current registration.", ""]
     after = summary.scan_figures(read_scan(rescan))
     rows = [("mean confidence (top section, along the path)", "mean_confidence_scan", "{:.3f}", 1.0),
             ("frames in contact (along the path)", "contact_fraction_scan", "{:.0f} %", 100.0),

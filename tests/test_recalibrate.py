@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from pipeline.cli import main
 from pipeline.config import DATA_DIR
+from pipeline.report import write_report
 from pipeline.store.plan import read_plan
 from registration.report import read_registered_pose
 
@@ -29,3 +32,13 @@ def test_recalibrated_run_replans_on_the_registered_pose_and_compares_the_scans(
     capsys.readouterr()
     assert main(["run", "--config", str(GOLDEN), "--out", str(out), "--recalibrate"]) == 0
     assert "all up to date" in capsys.readouterr().err
+    # A later registration (here: registration.json moved by 1 mm) makes recalibrated/ stale: the report
+    # says so instead of comparing a re-scan that belongs to another pose.
+    doc = json.loads((out / "registration.json").read_text())
+    doc["mri_T_base"][0][3] += 0.001
+    (out / "registration.json").write_text(json.dumps(doc))
+    report = write_report(out).read_text()
+    section = report[report.index("## Recalibration"):]
+    assert "is not compared" in section and "1.00 mm" in section and "| mean confidence" not in section
+    what_ran = report[report.index("## What ran"):report.index("## Plan")]
+    assert "| rescan |" not in what_ran and "| scan |" in what_ran
