@@ -118,9 +118,9 @@ class ScanWriter:
     attrs : metadata stored as root attributes (strings, numbers) or JSON (dicts/lists).
     ground_truth : static simulation truth, name -> array (e.g. ``base_T_phantom``).
 
-    Images are stored one frame per compressed chunk, so each frame is compressed once, when it is
-    flushed (a chunk of several frames was recompressed, and rewritten elsewhere in the
-    file, at every flush: 4x the time and 3x the file size).
+    Images are stored one frame per compressed chunk, so each frame is compressed once (a chunk of
+    several frames was recompressed, and rewritten elsewhere in the file, at every flush: 4x the time
+    and 3x the file size).
     """
 
     def __init__(self, path: str | Path, image_shape: tuple[int, int], probe_T_image: np.ndarray,
