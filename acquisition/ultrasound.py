@@ -192,7 +192,7 @@ def _lens_reverberation(rf, c, r_front, r_back, spacing_m, dz, two_k0):
 @numba.njit(cache=True, error_model="numpy")
 def _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n, out):
     """Nearest-voxel labels of the material samples k < n below the skin point (sample k at depth
-    (k + 1/2) du below it), into ``out``; a loop of its own so that the compiler vectorises it."""
+    (k + 1/2) du below it), into ``out``: all n are looked up before the column logic uses them."""
     px, py, pz = p[0], p[1], p[2]
     dx, dy, dw = direction[0], direction[1], direction[2]
     for k in range(n):

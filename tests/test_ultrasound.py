@@ -88,6 +88,16 @@ def test_frame_shape_and_determinism(fat_block):
     np.testing.assert_array_equal(a, image(again, pose, seed=3))
 
 
+def test_simulators_of_one_tissue_share_its_smoothed_indicator():
+    tissue = _block(0.0004, inclusions=False)
+    first, second = (UltrasoundSimulator(tissue, PROBE, speckle_seed=seed) for seed in (1, 2))
+    assert second.occupancy_volume is first.occupancy_volume and not first.occupancy_volume.flags.writeable
+    other = UltrasoundSimulator(_block(0.0004, inclusions=False), PROBE)   # equal labels, another array
+    assert other.occupancy_volume is not first.occupancy_volume
+    np.testing.assert_array_equal(other.occupancy_volume, first.occupancy_volume)
+    assert first.occupancy_volume.max() == 255 and first.occupancy_volume[0, 0, 0] == 0   # padded with air
+
+
 def test_geometric_indentation_is_the_depth_below_the_surface(fat_block):
     ind = fat_block.indentation(BASE_T_PHANTOM, probe_pose(SKIN_Z + 0.0023))
     np.testing.assert_allclose(ind, 0.0023, atol=1e-6)
