@@ -10,6 +10,7 @@ import trimesh
 from acquisition.planning import PlanError, PlanParams
 from pipeline import se3
 from pipeline.cli import main
+from pipeline.config import PHANTOM_CONFIG
 from pipeline.recording import rerun_cli
 from pipeline.stages.plan import make_plan
 from pipeline.store.plan import read_plan
@@ -54,7 +55,8 @@ def test_options_pose_units_ray_direction_variant(tmp_path, dome_stl):
     mesh_m.apply_transform(se3.make(se3.rotation_about([0, 1, 0], -np.pi / 2)))   # now faces +x
     mesh_file = tmp_path / "dome_m.ply"
     mesh_m.export(mesh_file)
-    assert main(["plan", "--surface", str(mesh_file), "--units", "m", "--path", "raster", "--ray-direction",
+    # the phantom config's [plan]: no reach check (the default breast job drops what the arm cannot reach)
+    assert main(["plan", "--config", str(PHANTOM_CONFIG), "--surface", str(mesh_file), "--units", "m", "--path", "raster", "--ray-direction",
                  "-1", "0", "0", "--variant", "4", "--line-spacing-mm", "15", "--drop-misses",
                  "--base-T-phantom", str(pose_file), "--out", str(tmp_path / "run")]) == 0
     plan = read_plan(tmp_path / "run" / "plan.h5")
@@ -94,7 +96,8 @@ def test_bad_base_T_phantom_is_refused(tmp_path, dome_stl, capsys, matrix, messa
 
 
 def test_misses_fail_on_the_command_line(tmp_path, dome_stl, capsys):
-    code = main(["plan", "--surface", str(dome_stl), "--path", "raster", "--out", str(tmp_path)])
+    code = main(["plan", "--config", str(PHANTOM_CONFIG), "--surface", str(dome_stl), "--path", "raster",
+                 "--out", str(tmp_path)])   # the phantom config's [plan] does not drop misses
     assert code == 2
     assert "missed the surface" in capsys.readouterr().err and not (tmp_path / "plan.h5").exists()
 

@@ -73,7 +73,10 @@ def run(config: RunConfig, out_dir: str | Path, *, surface: tuple[np.ndarray, np
         assumed = np.eye(4) if base_T_phantom is None else base_T_phantom
         truth = None
     plan = make_plan(*surface, config.plan, assumed, surface_name=surface_name, true_base_T_phantom=truth)
-    if config.plan.drop_unreachable:
+    if config.plan.drop_unreachable and truth is None and base_T_phantom is None:
+        say("plan: drop_unreachable skipped: the surface's place in the robot base frame is not given "
+            "(--base-T-phantom)")
+    elif config.plan.drop_unreachable:
         plan = drop_unreachable(plan, config)
     path = write_plan(Path(plan_file) if plan_file is not None else out_dir / PLAN_FILE, plan)
     with stage_recording(out_dir, "plan") as rec:
