@@ -12,12 +12,15 @@ import subprocess
 from pathlib import Path
 
 import h5py
+import numpy as np
 import pytest
 import rerun.blueprint as rrb
 
+from acquisition.probe import ProbeParams
 from pipeline import golden
 from pipeline.config import load_config
 from pipeline.recording import PLOTS, SCENE_ORIGIN, blueprint, merge_run, rerun_cli
+from pipeline.stages.scan import square_pixels
 
 # The register stage is not run here (it alone would double the test's time).
 NOT_RUN = ("world/registration",)
@@ -121,3 +124,14 @@ def test_merge_into_another_file_with_another_layout(run_dir):
     assert other.is_file() and (run_dir / "run.rrd").read_bytes() == before
     assert logged_entities(other).keys() == logged_entities(run_dir / "run.rrd").keys()
     assert not list(run_dir.glob("*.partial"))
+
+
+def test_2d_views_get_pixels_as_wide_as_deep():
+    probe = ProbeParams()
+    dx, dz = probe.pixel_spacing_m
+    ramp = np.tile(np.linspace(0.0, 255.0, probe.columns), (probe.rows, 1))   # brightness linear in x
+    square = square_pixels(ramp, probe)
+    assert square.dtype == np.uint8 and square.shape[0] == probe.rows
+    assert square.shape[1] * dz == pytest.approx(probe.columns * dx, abs=dz)  # same aperture, square pixels
+    expected = np.linspace(0.0, 255.0, square.shape[1])
+    assert np.abs(square[0].astype(float) - expected).max() <= 0.5 + 1e-9   # linear interpolation

@@ -224,13 +224,24 @@ def log_frame(rec: rr.RecordingStream, frame: dict, probe: ProbeParams, session:
     log_robot_pose(rec, session.model, session.scene.data.qpos.copy())
     rec.log("world/scan/base_T_ref", rr.Points3D([frame["base_T_ref"][:3, 3]], colors=[40, 200, 80], radii=0.0015))
     rec.log("world/scan/base_T_vs", rr.Points3D([frame["base_T_vs"][:3, 3]], colors=[230, 60, 200], radii=0.0015))
-    rec.log("image/ultrasound", rr.Image(frame["image"]).compress(jpeg_quality=_JPEG_QUALITY))
-    confidence = (np.clip(frame["confidence"], 0, 1) * 255).astype(np.uint8)
+    rec.log("image/ultrasound", rr.Image(square_pixels(frame["image"], probe)).compress(jpeg_quality=_JPEG_QUALITY))
+    confidence = square_pixels(np.clip(frame["confidence"], 0, 1) * 255, probe)
     rec.log("image/confidence", rr.Image(confidence).compress(jpeg_quality=_JPEG_QUALITY))
     rec.log("plots/confidence/c_mean", rr.Scalars(frame["c_mean"]))
     rec.log("plots/servo/z_mm", rr.Scalars(frame["adj_z_m"] * 1e3))
     rec.log("plots/servo/theta_deg", rr.Scalars(np.rad2deg(frame["adj_theta_rad"])))
     rec.log("plots/contact/force_n", rr.Scalars(frame["contact_force_n"]))
+
+
+def square_pixels(image: np.ndarray, probe: ProbeParams) -> np.ndarray:
+    """``image`` (rows, columns) resampled along its columns so that a pixel is as wide as it is deep (the
+    viewer draws pixels square; the probe's columns are wider than its rows are deep), as uint8."""
+    dx, dz = probe.pixel_spacing_m
+    columns = image.shape[1]
+    x = np.linspace(0, columns - 1, int(round(columns * dx / dz)))
+    left = np.minimum(x.astype(int), columns - 2)
+    w = x - left
+    return np.clip(image[:, left] * (1 - w) + image[:, left + 1] * w + 0.5, 0, 255).astype(np.uint8)
 
 
 def log_control(rec: rr.RecordingStream, row: dict) -> None:
