@@ -164,9 +164,16 @@ def _plan_section(plan, f: dict | None, figures_dir: Path) -> list[str]:
              f"| tilt from the ray direction | {np.rad2deg(f['tilt_min_rad']):.1f} to "
              f"{np.rad2deg(f['tilt_max_rad']):.1f} deg |",
              f"| height along the rays | {_mm(f['height_min_m'])} to {_mm(f['height_max_m'])} mm |",
-             f"| rays that missed | {f['rays_missed']} |", ""]
+             f"| rays that missed | {f['rays_missed']} |",
+             f"| waypoints left out | {_dropped(f['dropped'])} |", ""]
     figure = _plan_figure(plan, figures_dir / "plan.png")
     return lines + [f"![plan: waypoints on the surface]({FIGURE_DIR}/{figure.name})", ""]
+
+
+def _dropped(dropped: dict[str, int]) -> str:
+    """'141: 97 x out of reach; ...' from the plan's reason -> count, or 'none'."""
+    total = sum(dropped.values())
+    return f"{total}: " + "; ".join(f"{n} x {why}" for why, n in dropped.items()) if total else "none"
 
 
 def _plan_figure(plan, path: Path) -> Path:

@@ -55,6 +55,7 @@ def plan_figures(plan: Plan) -> dict:
             "waypoints": len(plan), "passes": int(len(np.unique(plan.segment))),
             "path_length_m": float(plan.s[-1] - plan.s[0]),
             "polyline_length_m": float(chord[same_pass].sum()), "rays_missed": int(plan.rays_missed),
+            "dropped": dict(plan.dropped),
             "tilt_min_rad": float(tilt.min()), "tilt_max_rad": float(tilt.max()),
             "height_min_m": float(height.min()), "height_max_m": float(height.max())}
 

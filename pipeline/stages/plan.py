@@ -47,13 +47,14 @@ def make_plan(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams, bas
         say(f"plan: dropped {planned.tilt_dropped} waypoints where the skin tilts more than "
             f"{params.max_tilt_deg:g} deg from the ray direction (plan.max_tilt_deg)")
     phantom_T_probe = apply_variant(planned.phantom_T_probe, params.variant, params.ray_direction)
+    dropped = {f"skin tilt over {params.max_tilt_deg:g} deg (plan.max_tilt_deg)": planned.tilt_dropped} if planned.tilt_dropped else {}
     return Plan(base_T_probe=base_T_phantom @ phantom_T_probe, phantom_T_probe=phantom_T_probe, s=planned.s,
                 segment=planned.segment, surface_vertices_m=np.asarray(vertices_m, float),
                 surface_faces=np.asarray(faces, np.int64), base_T_phantom=base_T_phantom,
                 path_kind=params.path, path_params=to_dict(params), variant=params.variant,
                 variant_name=VARIANTS[params.variant], predefined_m=planned.predefined_m,
                 predefined_pass=planned.predefined_pass, surface_name=surface_name,
-                rays_missed=planned.rays_missed, true_base_T_phantom=true_base_T_phantom)
+                rays_missed=planned.rays_missed, dropped=dropped, true_base_T_phantom=true_base_T_phantom)
 
 
 def run(config: RunConfig, out_dir: str | Path, *, surface: tuple[np.ndarray, np.ndarray] | None = None,
@@ -127,8 +128,10 @@ def drop_unreachable(plan: Plan, config: RunConfig) -> Plan:
                                 f"move the phantom/patient within reach (placement.translation_m) or replan the path")
     segment = np.unique(piece[keep], return_inverse=True)[1].astype(np.int64)
     dropped = len(plan) - int(keep.sum())
+    kinds = Counter(r.split(" (")[0] for r in reasons)
+    if dropped > len(reasons):
+        kinds["left alone between dropped ones (passes need 2 or more waypoints)"] = dropped - len(reasons)
     if dropped:
-        kinds = Counter(r.split(" (")[0] for r in reasons)
         say(f"plan: dropped {dropped} of {len(plan)} waypoints the robot cannot reach: "
             + "; ".join(f"{n} x {k}" for k, n in kinds.most_common()))
     s_kept, s_new, end = plan.s[keep], np.empty(int(keep.sum())), 0.0
@@ -137,7 +140,7 @@ def drop_unreachable(plan: Plan, config: RunConfig) -> Plan:
         s_new[sel] = end + (s_kept[sel] - s_kept[sel][0])
         end = s_new[sel][-1]
     return replace(plan, base_T_probe=plan.base_T_probe[keep], phantom_T_probe=plan.phantom_T_probe[keep],
-                   s=s_new, segment=segment)
+                   s=s_new, segment=segment, dropped={**plan.dropped, **dict(kinds.most_common())})
 
 
 def log_plan(rec: rr.RecordingStream, plan: Plan) -> None:

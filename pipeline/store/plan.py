@@ -12,13 +12,14 @@ Layout::
                                                    in the plane the rays start from (phantom frame, m)
     /base_T_phantom             (4, 4)             the phantom pose as assumed (measured) when planning
     /ground_truth/base_T_phantom (4, 4)            the true pose, in simulation only
-    @path_kind, @path_params (JSON), @variant, @variant_name, @surface_name, @rays_missed
+    @path_kind, @path_params (JSON), @variant, @variant_name, @surface_name, @rays_missed,
+    @dropped (JSON: why waypoints were left out of the path -> how many)
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,7 @@ class Plan:
     variant_name: str
     surface_name: str = ""
     rays_missed: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)  # reason -> waypoints left out
     predefined_m: np.ndarray | None = None
     predefined_pass: np.ndarray | None = None
     true_base_T_phantom: np.ndarray | None = None
@@ -76,6 +78,7 @@ def write_plan(path: str | Path, plan: Plan) -> Path:
         f.attrs["variant_name"] = plan.variant_name
         f.attrs["surface_name"] = plan.surface_name
         f.attrs["rays_missed"] = int(plan.rays_missed)
+        f.attrs["dropped"] = json.dumps(plan.dropped)
     return Path(path)
 
 
@@ -87,8 +90,10 @@ def read_plan(path: str | Path, with_ground_truth: bool = False) -> Plan:
             truth = store.transforms(f, "ground_truth/base_T_phantom")
         try:
             params = json.loads(store.text_attr(f, "path_params"))
+            dropped = json.loads(store.text_attr(f, "dropped", "{}"))
         except json.JSONDecodeError as exc:
-            raise store.StoreError(f"{path}: attribute path_params is not JSON ({exc})") from exc
+            raise store.StoreError(f"{path}: attribute path_params or dropped is not JSON ({exc}); "
+                                   "write the plan again with `rbus plan`") from exc
         plan = Plan(
             base_T_probe=store.transforms(f, "waypoints/base_T_probe"),
             phantom_T_probe=store.transforms(f, "waypoints/phantom_T_probe"),
@@ -105,6 +110,7 @@ def read_plan(path: str | Path, with_ground_truth: bool = False) -> Plan:
             variant_name=store.text_attr(f, "variant_name"),
             surface_name=store.text_attr(f, "surface_name", ""),
             rays_missed=int(f.attrs.get("rays_missed", 0)),
+            dropped=dropped,
             true_base_T_phantom=truth,
         )
     try:
