@@ -19,7 +19,9 @@ loop runs on two clocks: the reference's (the pre-sampled ``ticks``) and the rob
 the time the reference waited). Safety stops (lift off and retract): the image feed is not live for
 longer than ``image_timeout_s``; or, with the servo on, contact is lost for longer than
 ``contact_timeout_s`` while the servo is already at its deviation bound; or the reference has waited
-longer than ``hold_timeout_s`` without the robot catching up.
+longer than ``hold_timeout_s`` without the robot catching up; or, in any phase, the arm comes closer to
+the bed than ``min_bed_clearance_m`` (:mod:`acquisition.clearance`, checked at the image rate on the
+measured joints).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from acquisition.clearance import BedClearance, Clearance
 from acquisition.faults import FaultSchedule
 from acquisition.image_source import ImageSource
 from acquisition.probe import ProbeParams
@@ -61,22 +64,29 @@ class ScanParams:
     image_timeout_s: float = param(0.5, lo=0.05, hi=60.0, doc="no live image this long stops the scan, s")
     black_level: int = param(8, lo=0, hi=254, doc="a frame whose brightest pixel is <= this is black")
     final_hold_s: float = param(0.5, lo=0.0, hi=60.0, doc="hold the start pose this long after retracting, s")
+    min_bed_clearance_m: float = param(0.0, lo=-0.1, hi=0.2,
+                                       doc="the arm's collision shapes closer to the bed than this stop the scan, m "
+                                           "(0: touching; negative: tolerate that much overlap)")
 
 
 @dataclass
 class ScanResult:
     """What a finished (or stopped) scan reports: why it stopped, frames recorded, simulated time and the
-    SCAN-phase series the experiment table uses (:data:`acquisition.experiment_table.SUMMARY_FIELDS`)."""
+    SCAN-phase series the experiment table uses (:data:`acquisition.experiment_table.SUMMARY_FIELDS`), and
+    the arm's closest approach to the bed over the whole run (every phase) and its time on the robot's
+    clock, s."""
 
     stop_reason: str
     n_frames: int
     duration_s: float
     summary: dict = field(default_factory=dict)
+    closest_bed: Clearance | None = None
+    closest_bed_time_s: float = float("nan")
 
 
 FRAME_SCALARS = ("phase", "s_m", "image_valid", "tracking_valid", "c_mean", "e_c", "e_theta_rad", "mu_x_m", "mu_z_m",
                  "dz_m", "dtheta_rad", "adj_x_m", "adj_z_m", "adj_theta_rad", "servo_limited", "contact_force_n",
-                 "contact_fraction")
+                 "contact_fraction", "arm_bed_clearance_m")
 
 
 def frame_fields(probe: ProbeParams) -> dict:
@@ -89,14 +99,17 @@ def frame_fields(probe: ProbeParams) -> dict:
     tracking_valid (0/1); the features c_mean, e_c, e_theta_rad, mu_x_m, mu_z_m; the servo's increments
     dz_m, dtheta_rad and accumulated adjustment adj_x_m, adj_z_m, adj_theta_rad (ref_T_adj in the probe's
     x-z plane); servo_limited (at its deviation bound); contact_force_n (magnitude, N); contact_fraction
-    (share of lines coupled). Simulation truth: ground_truth/base_T_probe, ground_truth/base_T_phantom_now.
+    (share of lines coupled); arm_bed_clearance_m the last image-rate check of the arm's signed distance to
+    the bed (m, < 0 overlapping) and arm_bed_link its closest link (index into
+    :data:`acquisition.robot_model.LINK_NAMES`). Simulation truth: ground_truth/base_T_probe,
+    ground_truth/base_T_phantom_now.
     """
     shape = (probe.rows, probe.columns)
     fields = {"confidence": (shape, np.float32), "base_T_ref": ((4, 4), np.float64),
               "base_T_vs": ((4, 4), np.float64), "contact_wrench": ((6,), np.float64),
               "indentation_m": ((probe.columns,), np.float32), "coupled": ((probe.columns,), np.bool_),
               "ground_truth/base_T_probe": ((4, 4), np.float64),
-              "ground_truth/base_T_phantom_now": ((4, 4), np.float64)}
+              "ground_truth/base_T_phantom_now": ((4, 4), np.float64), "arm_bed_link": ((), np.int8)}
     fields.update({name: ((), np.float64) for name in FRAME_SCALARS})
     return fields
 
@@ -139,6 +152,7 @@ class ClosedLoopScan:
         self.servo = VisualServo(servo_params, probe)
         self.pacer = ReferencePacer(trajectory.params, session.control_period_s)
         self.top_rows = top_section_rows(probe, servo_params.top_section_depth_m)
+        self.bed_clearance = BedClearance(session.scene.params)
 
     def run(self, on_frame=None, on_control=None, max_duration_s: float | None = None) -> ScanResult:
         """Run to the end of the trajectory (or a safety stop). ``on_frame(dict)`` receives every recorded
@@ -159,6 +173,8 @@ class ClosedLoopScan:
                                                "indentation_m", "contact", "lag_m", "lag_rad")}
         n_frames = 0
         next_image = 0.0
+        next_clearance = 0.0
+        closest, closest_t = None, float("nan")
         phantom_now = self.base_T_phantom0
         k = 0          # index of the reference (its clock: ticks[k])
         waited = 0     # control periods the reference has waited for the robot
@@ -181,6 +197,15 @@ class ClosedLoopScan:
                           and self.pacer.hold(controller.state.base_T_probe, base_T_vs))
             if on_control is not None:
                 on_control(session.control_row(measurement, base_T_vs))
+            reason = None
+            if t + 1e-9 >= next_clearance:
+                next_clearance = t + image_period
+                self._clearance = self.bed_clearance(measurement.q)
+                if closest is None or self._clearance.distance_m < closest.distance_m:
+                    closest, closest_t = self._clearance, t
+                if self._clearance.distance_m < p.min_bed_clearance_m:
+                    reason = (f"arm at the bed: {self._clearance.link_name} {self._clearance.distance_m * 1e3:.1f} mm "
+                              f"from it (scan.min_bed_clearance_m {p.min_bed_clearance_m * 1e3:.1f} mm)")
             if t + 1e-9 >= next_image and phase in RECORDED_PHASES:
                 next_image = next_image + image_period if next_image + image_period > t else t + image_period
                 frame = self._image(t, phase, s_ref[k], measurement.q, base_T_ref, base_T_vs, phantom_now)
@@ -189,26 +214,27 @@ class ClosedLoopScan:
                     on_frame(frame)
                 if phase == Phase.SCAN:
                     self._collect(frame)
-                    reason = self._stop_check(t, frame)
-                    if reason is not None:
-                        self._stop_reason = reason
-                        exit_ = ExitTrajectory(base_T_vs, self.trajectory.base_T_start, t, self.trajectory.params)
-                        tail = np.arange(t + period, exit_.end_s + p.final_hold_s + period / 2, period)
-                        new_phases, new_refs, _ = exit_.sample(tail)
-                        ticks = np.concatenate([ticks[:k + 1], tail - waited * period])
-                        phases = np.concatenate([phases[:k + 1], new_phases])
-                        refs = np.concatenate([refs[:k + 1], new_refs])
-                        s_ref = np.concatenate([s_ref[:k + 1], np.full(len(tail), s_ref[k])])
-                        self.servo.reset()
-                        limit = tail[-1]
-                        self._held = False
+                    reason = reason or self._stop_check(t, frame)
+            if reason is not None and self._stop_reason == "completed":
+                self._stop_reason = reason
+                exit_ = ExitTrajectory(base_T_vs, self.trajectory.base_T_start, t, self.trajectory.params)
+                tail = np.arange(t + period, exit_.end_s + p.final_hold_s + period / 2, period)
+                new_phases, new_refs, _ = exit_.sample(tail)
+                ticks = np.concatenate([ticks[:k + 1], tail - waited * period])
+                phases = np.concatenate([phases[:k + 1], new_phases])
+                refs = np.concatenate([refs[:k + 1], new_refs])
+                s_ref = np.concatenate([s_ref[:k + 1], np.full(len(tail), s_ref[k])])
+                self.servo.reset()
+                limit = tail[-1]
+                self._held = False
             fri.command(tau)
             if self._held:
                 waited += 1
             else:
                 k += 1
         return ScanResult(stop_reason=self._stop_reason, n_frames=n_frames, duration_s=float(fri.time_s),
-                          summary={name: np.asarray(v, float) for name, v in self._summary.items()})
+                          summary={name: np.asarray(v, float) for name, v in self._summary.items()},
+                          closest_bed=closest, closest_bed_time_s=closest_t)
 
     def _collect(self, frame: dict) -> None:
         """Keep what the experiment table needs from a SCAN-phase frame."""
@@ -273,6 +299,7 @@ class ClosedLoopScan:
                  "phase": int(phase), "s_m": s_m, "image_valid": src.valid, "tracking_valid": tracking_valid,
                  "dz_m": dz, "dtheta_rad": dtheta, "adj_x_m": adj_x, "adj_z_m": adj_z, "adj_theta_rad": adj_theta,
                  "servo_limited": limited, "contact_force_n": session.contact_force_n(),
-                 "contact_fraction": float(np.mean(src.coupled))}
+                 "contact_fraction": float(np.mean(src.coupled)),
+                 "arm_bed_clearance_m": self._clearance.distance_m, "arm_bed_link": self._clearance.link}
         frame.update(dict(zip(FEATURE_NAMES, f.as_array())))
         return frame

@@ -74,7 +74,8 @@ def rerun_cli() -> str:
 # The time series: entity under plots/ -> plot title (units in the title; series names in the legend).
 PLOTS = (("confidence", "mean confidence (0-1)"), ("servo", "servo adjustments (mm, deg)"),
          ("contact", "contact force (N)"), ("energy", "energy (J)"), ("power", "power (W)"),
-         ("saip", "SAIP scalings lambda, beta (0-1)"), ("tanks", "energy tank levels (J)"))
+         ("saip", "SAIP scalings lambda, beta (0-1)"), ("tanks", "energy tank levels (J)"),
+         ("bed", "arm clearance to the bed (mm)"))
 # The 3D views look at the tissue from below and to the side, in the tissue's own frame (z up, origin at
 # the bed-hole plane), so the camera needs no knowledge of where a run placed it.
 SCENE_ORIGIN = "world/phantom"

@@ -236,6 +236,7 @@ def _scan_section(scan, f: dict | None, figures_dir: Path) -> list[str]:
              f"| coupled scan lines (along the path) | {get('coupled_lines_scan', '{:.0f} %', 100)} |",
              f"| contact force | mean {get('force_mean_scan_n', '{:.2f}')} N in contact, "
              f"max {get('force_max_n', '{:.2f}')} N |",
+             f"| closest approach of the arm to the bed (< 0: overlapping) | {_closest_bed(f)} |",
              f"| energy peak E_tot | {against('energy_max_j', 'energy_limit_j', 'J')} |",
              f"| power peak P_m | {against('power_max_w', 'power_limit_w', 'W')} |",
              f"| energy limit active (lambda < 1) | {get('lambda_active_fraction', '{:.1f} %', 100)} of control "
@@ -248,6 +249,13 @@ def _scan_section(scan, f: dict | None, figures_dir: Path) -> list[str]:
     if scan.control.get("time") is not None and len(scan.control["time"]):
         names.append(_energy_power_figure(scan, config, figures_dir / "scan_energy_power.png"))
     return lines + [f"![scan]({FIGURE_DIR}/{p.name})" for p in names] + [""]
+
+
+def _closest_bed(f: dict) -> str:
+    if "arm_bed_clearance_min_mm" not in f:
+        return "not recorded"
+    return (f"{f['arm_bed_clearance_min_mm']:.1f} mm, {f['arm_bed_clearance_link']}, "
+            f"t = {f['arm_bed_clearance_time_s']:.1f} s")
 
 
 def _shade_scan_phase(ax, scan) -> None:

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from acquisition.robot_model import LINK_NAMES
 from acquisition.tissue import LABEL, TissueModel
 from acquisition.trajectory import Phase
 from pipeline import se3
@@ -78,7 +79,9 @@ def scan_figures(scan: Scan) -> dict:
 
     Averages are over SCAN-phase frames (``*_scan``); maxima over every recorded frame or control row.
     A frame is in contact when its contact force is positive; the indentation is averaged over coupled
-    scan lines. lambda is active below 1 (energy limit), beta above 1 (power limit).
+    scan lines. lambda is active below 1 (energy limit), beta above 1 (power limit). The arm's closest
+    approach to the bed (``arm_bed_clearance_min_mm``, its link and time) is the scan's own over every
+    phase (its attributes), else the recorded frames'.
     """
     frames, control = scan.frames, scan.control
     in_scan = scan_phase_mask(scan)
@@ -113,11 +116,26 @@ def scan_figures(scan: Scan) -> dict:
     if "beta" in control and len(control["beta"]):
         out["beta_active_fraction"] = float(np.mean(control["beta"] > 1.0 + 1e-9))
         out["beta_max"] = float(np.max(control["beta"]))
+    out.update(_closest_bed_approach(scan))
     if "tank_energy_j" in control and len(control["tank_energy_j"]):
         out["tank_min_j"] = float(np.min(control["tank_energy_j"]))
         if "tank_threshold_j" in saip:
             out["tank_threshold_j"] = float(saip["tank_threshold_j"])
     return out
+
+
+def _closest_bed_approach(scan: Scan) -> dict:
+    attrs, frames = scan.attrs, scan.frames
+    if "arm_bed_clearance_min_m" in attrs:
+        return {"arm_bed_clearance_min_mm": float(attrs["arm_bed_clearance_min_m"]) * 1e3,
+                "arm_bed_clearance_link": str(attrs["arm_bed_clearance_link"]),
+                "arm_bed_clearance_time_s": float(attrs["arm_bed_clearance_time_s"])}
+    if "arm_bed_clearance_m" in frames and len(frames["arm_bed_clearance_m"]):
+        k = int(np.argmin(frames["arm_bed_clearance_m"]))
+        return {"arm_bed_clearance_min_mm": float(frames["arm_bed_clearance_m"][k]) * 1e3,
+                "arm_bed_clearance_link": LINK_NAMES[int(frames["arm_bed_link"][k])],
+                "arm_bed_clearance_time_s": float(frames["time"][k])}
+    return {}
 
 
 def breast_mask(tissue: TissueModel) -> np.ndarray:

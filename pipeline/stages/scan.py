@@ -125,10 +125,21 @@ def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStre
     with writer:
         result = loop.run(on_frame=on_frame, on_control=on_control)
         write_pending()
-        writer.set_attrs({"stop_reason": result.stop_reason})
+        writer.set_attrs({"stop_reason": result.stop_reason, **closest_bed_attrs(result)})
     if rec is not None:
         log_scan_end(rec, np.reshape(executed, (-1, 3)), loop.session, result.duration_s)
     return result
+
+
+def closest_bed_attrs(result: ScanResult) -> dict:
+    """The arm's closest approach to the bed over the whole scan (every phase) as scan.h5 attributes:
+    ``arm_bed_clearance_min_m`` (m, < 0 overlapping), ``arm_bed_clearance_link`` and
+    ``arm_bed_clearance_time_s``; {} when it was never checked."""
+    if result.closest_bed is None:
+        return {}
+    return {"arm_bed_clearance_min_m": result.closest_bed.distance_m,
+            "arm_bed_clearance_link": result.closest_bed.link_name,
+            "arm_bed_clearance_time_s": result.closest_bed_time_s}
 
 
 def run(config: RunConfig, out_dir: str | Path, plan_file: str | Path | None = None, force: bool = False,
@@ -231,6 +242,7 @@ def log_frame(rec: rr.RecordingStream, frame: dict, probe: ProbeParams, session:
     rec.log("plots/servo/z_mm", rr.Scalars(frame["adj_z_m"] * 1e3))
     rec.log("plots/servo/theta_deg", rr.Scalars(np.rad2deg(frame["adj_theta_rad"])))
     rec.log("plots/contact/force_n", rr.Scalars(frame["contact_force_n"]))
+    rec.log("plots/bed/clearance_mm", rr.Scalars(frame["arm_bed_clearance_m"] * 1e3))
 
 
 def square_pixels(image: np.ndarray, probe: ProbeParams) -> np.ndarray:
