@@ -11,6 +11,14 @@ through FRI:
    compensation of Coriolis/centrifugal torques (and gravity, if ``compensate_gravity``; on the real
    robot the KUKA controller does that). Friction is not modelled (F^ = 0). A joint-limit spring acts
    only within ``joint_limit_margin_rad`` of a position limit (its torque also goes through the tanks).
+   Beyond the paper's eq. 5 (which has no null-space term, so the 7-joint arm drifts freely in its
+   redundant direction while the probe holds its pose): an optional null-space posture spring towards a
+   reference posture ``q_ref`` (minimum-norm IK of the reference, :mod:`acquisition.posture`),
+   ``tau_ns = (I - J^T J^{+T}) K_ns (q_ref - q) = K_ns e_n`` with ``e_n = (I - J^+ J)(q_ref - q)`` the
+   error's null-space part (K_ns a scalar; the projector is symmetric), as KUKA's own Cartesian impedance
+   mode has a null-space stiffness. Its energy ``V_ns = K_ns |e_n|^2 / 2`` is added to V (so the energy
+   limit scales it with the spatial spring) and its torque goes through the power limit and the tanks
+   like the spring's.
 3. Energy limit (eqs. 6-8): ``E_tot = T + V``; above ``max_energy_j`` the spring stiffness is scaled by
    ``lambda = (Emax - T) / V`` clamped to [0, 1].
 4. Power limit (eqs. 9-11): the motion power ``P_m = (J^T W - B dq)^T dq``; above ``max_power_w`` the
@@ -40,15 +48,17 @@ from pipeline.params import param
 
 @numba.njit(cache=True)
 def _saip_law(J, W, V, T, dq, coriolis, gravity, M, q, damping, limit_lo, limit_hi, limit_k, tank, eps,
-              dq_max, dt, tau_max, energy_limit, max_energy, power_limit, max_power, tanks, compensate_gravity):
+              dq_max, dt, tau_max, energy_limit, max_energy, power_limit, max_power, tanks, compensate_gravity,
+              tau_ns):
     """Steps 2-5 of the module docstring for one period: torques (7,), their tank-routed part (7,),
     lambda, beta and the motion power P_m. J is the probe body Jacobian (6, 7), W the unscaled spring
-    wrench (6,) and V its energy, T the kinetic energy."""
+    wrench (6,), tau_ns the unscaled null-space posture torque (7,) and V their energy, T the kinetic
+    energy."""
     n = dq.shape[0]
     lam = 1.0
     if energy_limit and T + V > max_energy and V > 0.0:                       # eq. 7
         lam = min(max((max_energy - T) / V, 0.0), 1.0)
-    tau_spring = np.zeros(n)
+    tau_spring = lam * tau_ns
     for j in range(n):
         for i in range(6):
             tau_spring[j] += J[i, j] * lam * W[i]
@@ -127,6 +137,9 @@ class SaipParams:
                                           doc="distance from a position limit where the limit spring starts, rad")
     joint_limit_frequency_hz: float = param(8.0, lo=0.0, hi=20.0,
                                             doc="limit spring stiffness as M_nn (2 pi f)^2, Hz")
+    nullspace_stiffness_nm_per_rad: float = param(
+        0.0, lo=0.0, hi=50.0, doc="K_ns of the null-space posture spring towards the reference's IK posture, "
+                                  "N m/rad (0: off, the paper's eq. 5)")
 
     def validate(self) -> None:
         if len(self.joint_damping_nms_per_rad) != 7:
@@ -198,9 +211,11 @@ class SaipController:
         self.energy_delivered = np.zeros(7)
         self.energy_received = np.zeros(7)
 
-    def step(self, q: np.ndarray, base_T_desired: np.ndarray, time_s: float = 0.0) -> np.ndarray:
+    def step(self, q: np.ndarray, base_T_desired: np.ndarray, time_s: float = 0.0,
+             q_posture: np.ndarray | None = None) -> np.ndarray:
         """Joint torques (7,) N m to hold for the next period, from measured q (7,) rad and the desired
-        probe pose (4, 4)."""
+        probe pose (4, 4); ``q_posture`` (7,) rad the null-space spring's reference posture (None: no
+        null-space spring)."""
         if self._q_prev is None:
             raise RuntimeError("SaipController.step before reset(q): call reset with the first measurement")
         p = self.params
@@ -223,11 +238,18 @@ class SaipController:
         c = dyn.base_T_probe
         V, W = self.spring.potential_and_wrench(Rd @ c[:3, :3], Rd @ (c[:3, 3] - base_T_desired[:3, 3]))
         T = dyn.kinetic_energy
+        tau_ns = np.zeros(7)
+        if q_posture is not None and p.nullspace_stiffness_nm_per_rad > 0.0:
+            J = dyn.jacobian
+            e = np.asarray(q_posture, float) - q
+            e_n = e - np.linalg.pinv(J) @ (J @ e)
+            tau_ns = p.nullspace_stiffness_nm_per_rad * e_n
+            V += 0.5 * p.nullspace_stiffness_nm_per_rad * float(e_n @ e_n)
         tau, self._tau_tank, lam, beta, motion_power = _saip_law(
             dyn.jacobian, W, V, T, dq, dyn.coriolis, dyn.gravity, dyn.M, q, self.damping,
             self._limit_lo, self._limit_hi, self._limit_stiffness_per_inertia, self.tank_energy,
             p.tank_threshold_j, self.model.dq_max, dt, self.model.tau_max, p.energy_limit, p.max_energy_j,
-            p.power_limit, p.max_power_w, p.tanks, p.compensate_gravity)
+            p.power_limit, p.max_power_w, p.tanks, p.compensate_gravity, tau_ns)
         self.state = SaipState(
             time_s=time_s, kinetic_energy_j=T, spring_energy_j=lam * V, total_energy_j=T + lam * V,
             motion_power_w=motion_power, controller_power_w=motion_power + float(dyn.gravity @ dq),

@@ -34,6 +34,8 @@ from scipy.spatial.transform import Rotation
 from acquisition.clearance import BedClearance, Clearance
 from acquisition.faults import FaultSchedule
 from acquisition.image_source import ImageSource
+from acquisition.posture import reference_postures
+from acquisition.reachability import ReachabilityParams
 from acquisition.probe import ProbeParams
 from acquisition.servo import ServoParams, VisualServo, planar_parameters
 from acquisition.servo_features import FEATURE_NAMES, servo_features, top_section_rows
@@ -133,12 +135,14 @@ class ClosedLoopScan:
     faults : the fault schedule.
     rng : one Generator for electronic and tracking noise.
     feedforward : planned-surface feed-forward (the ``pd_ff`` controller), or None.
+    posture_ik : inverse-kinematics settings of the SAIP null-space spring's reference posture
+        (:mod:`acquisition.posture`); None, or a spring stiffness of 0: no reference posture.
     """
 
     def __init__(self, session, image_source: ImageSource, trajectory: ScanTrajectory | MultiPassTrajectory,
                  servo_params: ServoParams, scan_params: ScanParams, probe: ProbeParams,
                  base_T_phantom: np.ndarray, faults: FaultSchedule, rng: np.random.Generator,
-                 feedforward: SurfaceFeedforward | None = None):
+                 feedforward: SurfaceFeedforward | None = None, posture_ik: ReachabilityParams | None = None):
         self.session = session
         self.images = image_source
         self.trajectory = trajectory
@@ -149,6 +153,7 @@ class ClosedLoopScan:
         self.faults = faults
         self.rng = rng
         self.feedforward = feedforward
+        self.posture_ik = posture_ik
         self.servo = VisualServo(servo_params, probe)
         self.pacer = ReferencePacer(trajectory.params, session.control_period_s)
         self.top_rows = top_section_rows(probe, servo_params.top_section_depth_m)
@@ -163,6 +168,7 @@ class ClosedLoopScan:
         image_period = 1.0 / p.image_rate_hz
         ticks = np.arange(0.0, self.trajectory.duration_s + p.final_hold_s + period / 2, period)
         phases, refs, s_ref = self.trajectory.sample(ticks)
+        q_refs = self._postures(ticks, refs, fri.read().q)
         limit = np.inf if max_duration_s is None else max_duration_s   # on the robot's clock
         self._stop_reason = "completed"
         self._last_frame_t = None
@@ -192,7 +198,7 @@ class ClosedLoopScan:
             base_T_ref = refs[k]
             ref_T_adj = self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4)
             base_T_vs = base_T_ref @ ref_T_adj
-            tau = controller.step(measurement.q, base_T_vs, t)
+            tau = controller.step(measurement.q, base_T_vs, t, None if q_refs is None else q_refs[k])
             self._held = (phase == Phase.SCAN and self._stop_reason == "completed"
                           and self.pacer.hold(controller.state.base_T_probe, base_T_vs))
             if on_control is not None:
@@ -224,6 +230,8 @@ class ClosedLoopScan:
                 phases = np.concatenate([phases[:k + 1], new_phases])
                 refs = np.concatenate([refs[:k + 1], new_refs])
                 s_ref = np.concatenate([s_ref[:k + 1], np.full(len(tail), s_ref[k])])
+                if q_refs is not None:
+                    q_refs = np.concatenate([q_refs[:k + 1], self._postures(tail, new_refs, q_refs[k])])
                 self.servo.reset()
                 limit = tail[-1]
                 self._held = False
@@ -235,6 +243,13 @@ class ClosedLoopScan:
         return ScanResult(stop_reason=self._stop_reason, n_frames=n_frames, duration_s=float(fri.time_s),
                           summary={name: np.asarray(v, float) for name, v in self._summary.items()},
                           closest_bed=closest, closest_bed_time_s=closest_t)
+
+    def _postures(self, times_s, base_T_refs, q0) -> np.ndarray | None:
+        """The null-space spring's reference postures (M, 7) along the reference, or None (no spring)."""
+        if self.posture_ik is None or self.session.controller.params.nullspace_stiffness_nm_per_rad == 0.0:
+            return None
+        m = self.session.model
+        return reference_postures(m.model, m.data, m.probe_frame, times_s, base_T_refs, q0, self.posture_ik)
 
     def _collect(self, frame: dict) -> None:
         """Keep what the experiment table needs from a SCAN-phase frame."""

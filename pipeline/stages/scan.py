@@ -82,7 +82,8 @@ def prepare(config: RunConfig, plan: Plan, tissue, base_T_phantom: np.ndarray, s
     images = ImageSource(simulator, ConfidenceMapper(), black_level=config.scan.black_level)
     return ClosedLoopScan(session, images, trajectory, config.servo, config.scan, probe, base_T_phantom,
                           FaultSchedule(config.faults, trajectory.starts[Phase.SCAN]),
-                          np.random.default_rng([seed, _NOISE_STREAM]), feedforward)
+                          np.random.default_rng([seed, _NOISE_STREAM]), feedforward,
+                          config.reachability)
 
 
 def open_scan_file(path: str | Path, base_T_phantom: np.ndarray, attrs: dict, overwrite: bool,
