@@ -18,8 +18,9 @@ $(STAMP): pyproject.toml scripts/install-system-deps.sh
 run: setup
 	$(VENV)/bin/rbus run --out runs/default
 
+# BLAS single-threaded as in every rbus command (pipeline/cli.py): two workers on two cores, no spinning
 test: setup
-	$(PY) -m pytest -q -n 2 tests
+	OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m pytest -q -n 2 tests
 
 bench: setup
 	for name in $$($(VENV)/bin/rbus bench --list); do $(VENV)/bin/rbus bench $$name; done

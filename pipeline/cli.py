@@ -22,6 +22,10 @@ from pathlib import Path
 COMMANDS_PACKAGE = "pipeline.commands"
 ONE_CORE_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS",
                 "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+# Every command runs BLAS/LAPACK single-threaded unless the user sets these: the closed loop makes
+# thousands of small LAPACK calls per second (confidence maps), where a threaded OpenBLAS spins more than
+# it computes (the golden scan: 5.0 s -> 3.7 s on 2 cores). OpenMP and numba threads are left alone.
+BLAS_ENV = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
 
 
 @dataclass(frozen=True)
@@ -83,8 +87,10 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     selected = next((a for a in argv if not a.startswith("-")), None)
+    # before NumPy / numba / OpenMP start their thread pools: benchmarks on one core, BLAS single-threaded
+    for var in BLAS_ENV:
+        os.environ.setdefault(var, "1")
     if selected == "bench":
-        # Benchmarks run on one core: set before NumPy / numba / OpenMP start their thread pools.
         for var in ONE_CORE_ENV:
             os.environ[var] = "1"
     try:
