@@ -102,8 +102,3 @@ class RobotSession:
     def flange_wrench(self) -> np.ndarray:
         """Flange force/torque sensor reading (f, m), (6,)."""
         return self.fri.flange_force_torque()
-
-    def link_positions(self) -> np.ndarray:
-        """Origins of the links (base to probe holder) and the probe at the current state, (10, 3)."""
-        q = self.scene.data.qpos.copy()
-        return np.vstack([self.model.base_T_links(q)[:, :3, 3], self.model.base_T_probe(q)[:3, 3]])
