@@ -17,19 +17,7 @@ import numpy as np
 import pinocchio as pin
 
 from acquisition.robot_model import LINK_NAMES, URDF_PATH
-from acquisition.scene import SceneParams
-
-
-def bed_slabs(params: SceneParams) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The bed as four boxes around the square hole: (centre (3,), full size (3,)) in the base frame, m."""
-    cx, cy = params.hole_center_xy_m
-    z = params.bed_top_m - params.bed_thickness_m / 2
-    half_l, half_w, h = params.bed_length_m / 2, params.bed_width_m / 2, params.hole_size_m / 2
-    x0, x1, y0, y1 = cx - half_l, cx + half_l, cy - half_w, cy + half_w
-    ranges = [((x0, cx - h), (y0, y1)), ((cx + h, x1), (y0, y1)),   # in front of / behind the hole
-              ((cx - h, cx + h), (y0, cy - h)), ((cx - h, cx + h), (cy + h, y1))]   # left / right of it
-    return [(np.array([(xa + xb) / 2, (ya + yb) / 2, z]), np.array([xb - xa, yb - ya, params.bed_thickness_m]))
-            for (xa, xb), (ya, yb) in ranges]
+from acquisition.scene import SceneParams, bed_slabs
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,18 @@ def _quat_wxyz(R: np.ndarray) -> np.ndarray:
     return np.array([w, x, y, z])
 
 
+def bed_slabs(params: SceneParams) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The bed as four boxes around the square hole: (centre (3,), full size (3,)) in the base frame, m."""
+    cx, cy = params.hole_center_xy_m
+    z = params.bed_top_m - params.bed_thickness_m / 2
+    half_l, half_w, h = params.bed_length_m / 2, params.bed_width_m / 2, params.hole_size_m / 2
+    x0, x1, y0, y1 = cx - half_l, cx + half_l, cy - half_w, cy + half_w
+    ranges = [((x0, cx - h), (y0, y1)), ((cx + h, x1), (y0, y1)),   # in front of / behind the hole
+              ((cx - h, cx + h), (y0, cy - h)), ((cx - h, cx + h), (cy + h, y1))]   # left / right of it
+    return [(np.array([(xa + xb) / 2, (ya + yb) / 2, z]), np.array([xb - xa, yb - ya, params.bed_thickness_m]))
+            for (xa, xb), (ya, yb) in ranges]
+
+
 class Scene:
     """MuJoCo model and data of the robot, bed and tissue.
 
@@ -99,18 +111,9 @@ class Scene:
         world = spec.worldbody
         world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.01], contype=0,
                        conaffinity=0, rgba=[0.8, 0.8, 0.8, 1])
-        cx, cy = p.hole_center_xy_m
-        z = p.bed_top_m - p.bed_thickness_m / 2
-        half_l, half_w, h = p.bed_length_m / 2, p.bed_width_m / 2, p.hole_size_m / 2
-        x0, x1, y0, y1 = cx - half_l, cx + half_l, cy - half_w, cy + half_w
-        slabs = [  # (x range, y range): in front of, behind, left of and right of the hole
-            ((x0, cx - h), (y0, y1)), ((cx + h, x1), (y0, y1)),
-            ((cx - h, cx + h), (y0, cy - h)), ((cx - h, cx + h), (cy + h, y1))]
-        for i, ((xa, xb), (ya, yb)) in enumerate(slabs):
-            world.add_geom(name=f"bed_{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                           size=[(xb - xa) / 2, (yb - ya) / 2, p.bed_thickness_m / 2],
-                           pos=[(xa + xb) / 2, (ya + yb) / 2, z], contype=0, conaffinity=0,
-                           rgba=[0.3, 0.45, 0.6, 1])
+        for i, (centre, size) in enumerate(bed_slabs(p)):
+            world.add_geom(name=f"bed_{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=size / 2, pos=centre,
+                           contype=0, conaffinity=0, rgba=[0.3, 0.45, 0.6, 1])
 
     def reset(self, q: np.ndarray) -> None:
         """Put the robot at rest at configuration q (rad)."""

@@ -8,9 +8,9 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from acquisition.clearance import BedClearance, bed_slabs
+from acquisition.clearance import BedClearance
 from acquisition.robot_model import HOME_Q, LINK_NAMES, URDF_PATH, RobotModel
-from acquisition.scene import SceneParams
+from acquisition.scene import SceneParams, bed_slabs
 from acquisition.trajectory import Phase
 
 # A bed whose solid part (the slab in front of the hole) spans x -0.1 .. 1.29 m, y +-0.75 m: over the arm.

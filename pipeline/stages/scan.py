@@ -26,7 +26,7 @@ from acquisition.robot_log import log_robot_geometry, log_robot_pose
 from acquisition.robot_model import JOINT_NAMES
 from acquisition.robot_session import CONTROL_FIELDS, RobotSession
 from acquisition.scan_loop import ClosedLoopScan, ScanResult, frame_fields
-from acquisition.scene import SceneParams
+from acquisition.scene import SceneParams, bed_slabs
 from acquisition.servo_features import FEATURE_NAMES
 from acquisition.surface_feedforward import SurfaceFeedforward
 from acquisition.trajectory import MultiPassTrajectory, Phase, ScanTrajectory, along_axis
@@ -204,15 +204,8 @@ def log_scan_end(rec: rr.RecordingStream, executed_m: np.ndarray, session: Robot
 
 def _log_bed(rec: rr.RecordingStream, params: SceneParams) -> None:
     """The bed as four slabs around the breast hole (the scene's geometry, ``acquisition.scene``)."""
-    cx, cy = params.hole_center_xy_m
-    half_l, half_w, h = params.bed_length_m / 2, params.bed_width_m / 2, params.hole_size_m / 2
-    x0, x1, y0, y1 = cx - half_l, cx + half_l, cy - half_w, cy + half_w
-    slabs = np.array([((x0, cx - h), (y0, y1)), ((cx + h, x1), (y0, y1)),
-                      ((cx - h, cx + h), (y0, cy - h)), ((cx - h, cx + h), (cy + h, y1))])   # (4, xy, lo/hi)
-    z = params.bed_top_m - params.bed_thickness_m / 2
-    centers = np.column_stack([slabs.mean(axis=2), np.full(4, z)])
-    half_sizes = np.column_stack([np.diff(slabs, axis=2)[..., 0] / 2, np.full(4, params.bed_thickness_m / 2)])
-    rec.log("world/bed", rr.Boxes3D(centers=centers, half_sizes=half_sizes, colors=[[80, 115, 150, 110]],
+    centers, sizes = (np.array(column) for column in zip(*bed_slabs(params)))
+    rec.log("world/bed", rr.Boxes3D(centers=centers, half_sizes=sizes / 2, colors=[[80, 115, 150, 110]],
                                     fill_mode="solid"), static=True)
 
 
