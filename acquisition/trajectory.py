@@ -15,7 +15,11 @@ Phases, in order (:class:`Phase`)::
 A plan of several passes (raster lines) is a :class:`MultiPassTrajectory`: one :class:`ScanTrajectory`
 per pass, each approaching from where the previous one lifted off, and only the last one retracting.
 
-Point-to-point phases follow a quintic (minimum-jerk) time profile; poses between two poses are
+Point-to-point phases (APPROACH, RETRACT) take their configured duration, or longer where their turn would
+peak above ``max_rotation_rate_rad_s`` (:func:`point_to_point_s`): between the passes of a radial plan the
+probe turns by up to ~1.5 rad, which in 4 s would cost more kinetic energy than E_max holds, the energy
+limit would take the spring's stiffness and the arm would coast (on the breast default, into the bed).
+They follow a quintic (minimum-jerk) time profile; poses between two poses are
 interpolated linearly in position and by slerp in rotation (:func:`pipeline.se3.interpolate`), so the
 reference is continuous with zero velocity at phase boundaries (except SCAN, which moves at a speed
 constant between waypoints). The servo adjusts the reference in SETTLE and SCAN and holds its adjustment
@@ -49,12 +53,16 @@ class TrajectoryParams:
     hold_timeout_s: float = param(3.0, lo=0.1, hi=60.0,
                                   doc="a reference held this long without the robot catching up stops the scan, s")
     approach_height_m: float = param(0.015, lo=0.0, hi=0.3, doc="hover distance before the first waypoint, m")
-    approach_duration_s: float = param(1.5, lo=0.1, hi=60.0, doc="time from the start pose to the hover pose, s")
+    approach_duration_s: float = param(1.5, lo=0.1, hi=60.0,
+                                       doc="time from the start pose to the hover pose, s (longer where the turn "
+                                           "would exceed max_rotation_rate_rad_s)")
     descend_speed_m_s: float = param(0.015, lo=1e-3, hi=0.2, doc="speed of the descent to contact, m/s")
     settle_s: float = param(0.5, lo=0.0, hi=30.0, doc="dwell at the first waypoint before scanning, s")
     lift_height_m: float = param(0.015, lo=0.0, hi=0.3, doc="lift-off distance along the probe axis, m")
     lift_speed_m_s: float = param(0.02, lo=1e-3, hi=0.2, doc="lift-off speed, m/s")
-    retract_duration_s: float = param(1.5, lo=0.1, hi=60.0, doc="time from the lifted pose to the start pose, s")
+    retract_duration_s: float = param(1.5, lo=0.1, hi=60.0,
+                                      doc="time from the lifted pose to the start pose, s (longer where the turn "
+                                          "would exceed max_rotation_rate_rad_s)")
 
 
 class Phase(enum.IntEnum):
@@ -87,6 +95,16 @@ def minimum_jerk(u: np.ndarray | float) -> np.ndarray | float:
     """Quintic profile 10u^3 - 15u^4 + 6u^5 on u clipped to [0, 1]: 0 -> 1 with zero end velocity/acceleration."""
     u = np.clip(u, 0.0, 1.0)
     return u**3 * (10 - 15 * u + 6 * u**2)
+
+
+MINIMUM_JERK_PEAK_RATE = 1.875  # peak / mean rate of the minimum-jerk profile (its derivative at u = 1/2)
+
+
+def point_to_point_s(base_T_a: np.ndarray, base_T_b: np.ndarray, minimum_s: float, params: TrajectoryParams) -> float:
+    """Duration of a minimum-jerk move from pose a to pose b: ``minimum_s``, or longer where the turn between
+    them would otherwise peak above ``max_rotation_rate_rad_s`` (the SAIP kinetic budget), s."""
+    angle = se3.distance(base_T_a, base_T_b)[1]
+    return max(minimum_s, MINIMUM_JERK_PEAK_RATE * angle / params.max_rotation_rate_rad_s)
 
 
 def along_axis(base_T_probe: np.ndarray, distance_m: float) -> np.ndarray:
@@ -127,18 +145,19 @@ class ScanTrajectory:
         self.base_T_start = se3.check_rigid(base_T_start, "start pose")
         self.hover = along_axis(waypoints[0], -params.approach_height_m)
         self.lifted = along_axis(waypoints[-1], -params.lift_height_m)
-        durations = {
-            Phase.APPROACH: params.approach_duration_s,
-            Phase.DESCEND: params.approach_height_m / params.descend_speed_m_s,
-            Phase.SETTLE: params.settle_s,
-            Phase.SCAN: float(self.scan_times_s[-1]),
-            Phase.LIFT: params.lift_height_m / params.lift_speed_m_s,
-            Phase.RETRACT: params.retract_duration_s if retract else 0.0,
-        }
         if not retract:
             self.base_T_end = self.lifted
         else:
             self.base_T_end = self.base_T_start if base_T_end is None else se3.check_rigid(base_T_end, "end pose")
+        durations = {
+            Phase.APPROACH: point_to_point_s(self.base_T_start, self.hover, params.approach_duration_s, params),
+            Phase.DESCEND: params.approach_height_m / params.descend_speed_m_s,
+            Phase.SETTLE: params.settle_s,
+            Phase.SCAN: float(self.scan_times_s[-1]),
+            Phase.LIFT: params.lift_height_m / params.lift_speed_m_s,
+            Phase.RETRACT: point_to_point_s(self.lifted, self.base_T_end, params.retract_duration_s, params)
+            if retract else 0.0,
+        }
         self.durations = durations
         self.starts = {}
         t = 0.0
@@ -347,7 +366,8 @@ class ExitTrajectory:
         self.base_T_start = np.asarray(base_T_start, float)
         self.lifted = along_axis(self.base_T_from, -params.lift_height_m)
         self.durations = {Phase.LIFT: params.lift_height_m / params.lift_speed_m_s,
-                          Phase.RETRACT: params.retract_duration_s}
+                          Phase.RETRACT: point_to_point_s(self.lifted, self.base_T_start, params.retract_duration_s,
+                                                          params)}
         self.starts = {Phase.LIFT: t0_s, Phase.RETRACT: t0_s + self.durations[Phase.LIFT]}
         self.end_s = self.starts[Phase.RETRACT] + self.durations[Phase.RETRACT]
 

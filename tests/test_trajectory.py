@@ -20,7 +20,8 @@ def _path(n=6, length=0.05):
 def test_phases_follow_their_durations():
     poses, s = _path()
     p = TrajectoryParams(scan_speed_m_s=0.01, approach_height_m=0.03, approach_duration_s=1.0, descend_speed_m_s=0.015,
-                         settle_s=0.5, lift_height_m=0.02, lift_speed_m_s=0.02, retract_duration_s=1.5)
+                         settle_s=0.5, lift_height_m=0.02, lift_speed_m_s=0.02, retract_duration_s=1.5,
+                         max_rotation_rate_rad_s=10.0)   # the configured durations (the rate limit: below)
     traj = ScanTrajectory(poses, s, se3.make(translation=(0.4, 0.0, 0.5)), p)
     assert traj.durations[Phase.DESCEND] == pytest.approx(2.0)
     assert traj.durations[Phase.SCAN] == pytest.approx(5.0)
@@ -102,7 +103,7 @@ def test_multi_pass_lifts_between_passes_and_retracts_once():
     from acquisition.trajectory import MultiPassTrajectory
 
     waypoints, s, segment = _two_passes()
-    params = TrajectoryParams()
+    params = TrajectoryParams(max_rotation_rate_rad_s=10.0)   # the configured durations (the rate limit: below)
     start = se3.make(translation=(0.0, 0.0, 0.7))
     traj = MultiPassTrajectory(waypoints, s, segment, start, params)
     assert traj.length_m == pytest.approx(0.04)
@@ -182,3 +183,18 @@ def test_pacer_holds_beyond_the_lag_bound_and_resumes_below_half_of_it():
     for _ in range(4):
         pacer.hold(measured, commanded(angle_rad=0.061))
     assert pacer.held_s == pytest.approx(0.025) and pacer.timed_out
+
+
+def test_point_to_point_phases_turn_no_faster_than_the_rate_limit():
+    params = TrajectoryParams(approach_duration_s=1.0, retract_duration_s=1.0, max_rotation_rate_rad_s=0.25)
+    waypoints = np.stack([se3.make(np.eye(3), [0.6, 0.0, 0.8]), se3.make(np.eye(3), [0.61, 0.0, 0.8])])
+    start = se3.make(se3.rotation_about(np.array([0.0, 0.0, 1.0]), 1.2), [0.6, 0.1, 0.7])   # 1.2 rad from the path's orientation
+    trajectory = ScanTrajectory(waypoints, np.array([0.0, 0.01]), start, params)
+    assert trajectory.durations[Phase.APPROACH] == pytest.approx(1.875 * 1.2 / 0.25)
+    assert trajectory.durations[Phase.RETRACT] == pytest.approx(1.875 * 1.2 / 0.25)
+    t = np.arange(0.0, trajectory.duration_s, 0.005)
+    _, poses, _ = trajectory.sample(t)
+    rates = [se3.distance(a, b)[1] / 0.005 for a, b in zip(poses[:-1], poses[1:])]
+    assert max(rates) <= 0.25 * 1.001
+    small_turn = ScanTrajectory(waypoints, np.array([0.0, 0.01]), waypoints[0] @ se3.make(np.eye(3), [0, 0, -0.05]), params)
+    assert small_turn.durations[Phase.APPROACH] == 1.0   # the configured duration where the turn is slow enough
