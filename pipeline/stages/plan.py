@@ -109,7 +109,7 @@ def drop_unreachable(plan: Plan, config: RunConfig) -> Plan:
                                  replace(reach, check_offsets_m=(0.0,)))[0]
         except ReachabilityError as exc:
             keep[first] = False
-            reasons.append("its start pose " + str(exc).split(": ", 1)[1].split(";")[0])
+            reasons.append("its start pose: " + str(exc).split(": ", 1)[1].split(";")[0])
             continue
         mask, why = reachable_mask(robot.model, robot.data, robot.probe_frame, plan.base_T_probe[keep], q_start, reach)
         if mask[0]:
