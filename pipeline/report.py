@@ -31,7 +31,6 @@ REPORT_FILE = "report.md"
 CONFIG_FILE = "config.json"
 FIGURE_DIR = "figures"
 MANIFEST_DIR = ".rbus"
-RECALIBRATION_STAGES = ("replan", "rescan")  # the stages `rbus run --recalibrate` adds
 # Distributions whose versions the report lists (import name differs for some: pin is pinocchio).
 PACKAGES = ("rbus", "numpy", "scipy", "h5py", "mujoco", "pin", "open3d", "rerun-sdk", "trimesh",
             "opencv-python-headless", "scikit-image", "matplotlib")
@@ -59,7 +58,7 @@ def write_report(out_dir: str | Path, config=None) -> Path:
     config_doc, config_source = _run_config(out_dir, loaded["scan"])
     lines = ["# rbus run report", "", f"Run folder: `{out_dir}`", ""]
     stale = _stale_recalibration(out_dir)
-    lines += _what_ran(out_dir, config_doc, config_source, skip=RECALIBRATION_STAGES if stale else ())
+    lines += _what_ran(out_dir, config_doc, config_source, skip=summary.RECALIBRATION_STAGES if stale else ())
     lines += _plan_section(loaded["plan"], figures["plan"], figures_dir)
     lines += _scan_section(loaded["scan"], figures["scan"], figures_dir)
     lines += _reconstruct_section(loaded["reconstruct"], figures["reconstruct"], figures_dir)

@@ -111,7 +111,7 @@ def main_job(recalibrate: bool = False) -> list[Stage]:
     """
     from pipeline import report
     from pipeline.stages import plan, reconstruct, register, scan
-    from pipeline.summary import RECALIBRATED_DIR
+    from pipeline.summary import RECALIBRATED_DIR, RECALIBRATION_STAGES
     from registration.report import read_registered_pose
 
     def scan_stage(config: RunConfig, out_dir: Path) -> None:
@@ -145,9 +145,9 @@ def main_job(recalibrate: bool = False) -> list[Stage]:
         replanned = f"{RECALIBRATED_DIR}/{plan.PLAN_FILE}"
         rescanned = f"{RECALIBRATED_DIR}/{scan.SCAN_FILE}"
         stages += [
-            Stage("replan", replan_stage, outputs=(replanned,), inputs=(register.REGISTRATION_FILE,),
+            Stage(RECALIBRATION_STAGES[0], replan_stage, outputs=(replanned,), inputs=(register.REGISTRATION_FILE,),
                   sections=plan_sections),
-            Stage("rescan", rescan_stage, outputs=(rescanned,), inputs=(replanned,), sections=scan_sections),
+            Stage(RECALIBRATION_STAGES[1], rescan_stage, outputs=(rescanned,), inputs=(replanned,), sections=scan_sections),
         ]
         report_inputs += (rescanned,)
     stages.append(Stage("report", lambda config, out_dir: report.write_report(out_dir, config),

@@ -32,6 +32,7 @@ from pipeline.store.volume import Volume, read_volume
 PLAN_FILE, SCAN_FILE, VOLUME_FILE, REGISTRATION_FILE = "plan.h5", "scan.h5", "volume.h5", "registration.json"
 STAGE_FILES = {"plan": PLAN_FILE, "scan": SCAN_FILE, "reconstruct": VOLUME_FILE, "register": REGISTRATION_FILE}
 RECALIBRATED_DIR = "recalibrated"  # `rbus run --recalibrate`: re-plan and re-scan on the registered pose
+RECALIBRATION_STAGES = ("replan", "rescan")  # the stages it adds, into RECALIBRATED_DIR
 # Labels that are not breast tissue: the chest wall (muscle, bone) above the breast, air and coupling gel.
 NOT_BREAST = tuple(LABEL[name] for name in ("air", "gel", "muscle", "bone"))
 
