@@ -188,3 +188,11 @@ def to_dict(instance: Any) -> dict:
             return [plain(x) for x in v]
         return v
     return plain(instance)
+
+
+def with_command_line(config: Any, section: str, values: dict) -> Any:
+    """``config`` (a frozen dataclass of parameter sections) with the command line's ``values`` for its
+    ``section`` applied (a value ``None`` was not given), validated as :func:`build` validates a file's."""
+    current = getattr(config, section)
+    table = {**to_dict(current), **{k: v for k, v in values.items() if v is not None}}
+    return dataclasses.replace(config, **{section: build(type(current), table, "the command line", section)})

@@ -1,7 +1,6 @@
 """The arm's clearance to the bed (acquisition/clearance.py) against closed-form distances, and the scan's
 safety stop when the arm comes too close to the bed."""
 
-import dataclasses
 import time
 import xml.etree.ElementTree as ET
 
@@ -105,18 +104,14 @@ def test_scan_stops_when_the_arm_nears_the_bed(tmp_path):
     """A short phantom scan with a clearance bound above the arm's: it stops at once, names the link, lifts
     off and retracts, with the SAIP energy and power limits holding (with the default bound, 0, the scans of
     tests/test_scan_loop.py complete); scan.h5 and its summary carry the closest approach."""
+    from tests.planned_phantom import planned_phantom
     from tests.test_scan_loop import ENERGY_TOL_J, POWER_TOL_W, _config
-    from acquisition.placement import true_base_T_phantom
-    from acquisition.tissue_models import load_tissue_model
     from pipeline import summary
-    from pipeline.stages.plan import make_plan
     from pipeline.stages.scan import open_scan_file, prepare, scan_to_file
     from pipeline.store.scan import read_scan
 
     cfg = _config()
-    tissue = load_tissue_model(cfg)
-    truth = true_base_T_phantom(cfg.placement)
-    plan = make_plan(tissue.surface_vertices_m, tissue.surface_faces, cfg.plan, truth, true_base_T_phantom=truth)
+    tissue, truth, plan = planned_phantom(cfg)
     nominal = prepare(cfg, plan, tissue, truth, seed=3)
     bound = nominal.bed_clearance(nominal.session.scene.data.qpos.copy()).distance_m + 0.01
     loop = prepare(_config(scan={"min_bed_clearance_m": bound}), plan, tissue, truth, seed=3)

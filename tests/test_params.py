@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import pytest
 
 from pipeline.config import DEFAULT_CONFIG, RunConfig, load_config
-from pipeline.params import ConfigError, build, param, section, to_dict
+from pipeline.params import ConfigError, build, param, section, to_dict, with_command_line
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,14 @@ def test_bad_values_name_key_file_and_range(table, words):
     assert "my.toml" in message
     for word in words:
         assert word in message
+
+
+def test_command_line_values_override_one_section_and_are_validated():
+    cfg = build(Outer, {"count": 5, "inner": {"gain": 2.0}})
+    changed = with_command_line(cfg, "inner", {"mode": "ff", "gain": None})   # None: option not given
+    assert changed.inner == Inner(gain=2.0, mode="ff") and changed.count == 5 and cfg.inner.mode == "pd"
+    with pytest.raises(ConfigError, match=r"the command line: inner\.gain = 11\.0 .*\[0\.0, 10\.0\]"):
+        with_command_line(cfg, "inner", {"gain": 11.0})
 
 
 def test_default_config_file_loads_and_round_trips():

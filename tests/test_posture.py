@@ -118,16 +118,12 @@ def test_reference_postures_follow_the_reference_continuously(model):
 def test_scan_with_the_posture_spring_stays_within_the_limits():
     """The short phantom scan of tests/test_scan_loop.py with the spring on: it completes, E_tot <= Emax
     and P_m <= Pmax throughout."""
+    from tests.planned_phantom import planned_phantom
     from tests.test_scan_loop import ENERGY_TOL_J, POWER_TOL_W, _config
-    from acquisition.placement import true_base_T_phantom
-    from acquisition.tissue_models import load_tissue_model
-    from pipeline.stages.plan import make_plan
     from pipeline.stages.scan import prepare
 
     cfg = _config(saip={"nullspace_stiffness_nm_per_rad": 5.0})
-    tissue = load_tissue_model(cfg)
-    truth = true_base_T_phantom(cfg.placement)
-    plan = make_plan(tissue.surface_vertices_m, tissue.surface_faces, cfg.plan, truth, true_base_T_phantom=truth)
+    tissue, truth, plan = planned_phantom(cfg)
     loop = prepare(cfg, plan, tissue, truth, seed=3)
     control = []
     result = loop.run(on_control=control.append)

@@ -11,12 +11,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from acquisition.placement import true_base_T_phantom
-from acquisition.tissue_models import load_tissue_model
 from acquisition.trajectory import Phase, ReferencePacer
 from pipeline.config import PHANTOM_CONFIG, load_config
-from pipeline.stages.plan import make_plan
 from pipeline.stages.scan import prepare
+from tests.planned_phantom import planned_phantom
 
 ENERGY_TOL_J = 1e-6
 
@@ -35,11 +33,7 @@ def _config(**trajectory):
 
 @pytest.fixture(scope="module")
 def world():
-    cfg = _config()
-    tissue = load_tissue_model(cfg)
-    truth = true_base_T_phantom(cfg.placement)
-    plan = make_plan(tissue.surface_vertices_m, tissue.surface_faces, cfg.plan, truth, true_base_T_phantom=truth)
-    return tissue, truth, plan
+    return planned_phantom(_config())
 
 
 def _scan(world, **trajectory):

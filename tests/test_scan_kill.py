@@ -11,13 +11,11 @@ import h5py
 import numpy as np
 import pytest
 
-from acquisition.placement import true_base_T_phantom
-from acquisition.tissue_models import load_tissue_model
 from pipeline import se3
 from pipeline.config import load_config
-from pipeline.stages.plan import make_plan
 from pipeline.store.plan import write_plan
 from pipeline.store.scan import read_scan
+from tests.planned_phantom import planned_phantom
 
 CONFIG = """
 [plan]
@@ -40,10 +38,7 @@ def test_sigkill_mid_scan_leaves_every_frame_readable(tmp_path):
     config_file = tmp_path / "config.toml"
     config_file.write_text(CONFIG)
     cfg = load_config(config_file)
-    tissue = load_tissue_model(cfg)
-    truth = true_base_T_phantom(cfg.placement)
-    write_plan(tmp_path / "plan.h5", make_plan(tissue.surface_vertices_m, tissue.surface_faces, cfg.plan, truth,
-                                               true_base_T_phantom=truth))
+    write_plan(tmp_path / "plan.h5", planned_phantom(cfg).plan)
     scan_file = tmp_path / "scan.h5"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "scan", "--plan", str(tmp_path / "plan.h5"),

@@ -10,15 +10,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from acquisition.placement import true_base_T_phantom
-from acquisition.tissue_models import load_tissue_model
 from acquisition.trajectory import Phase
 from pipeline import se3
 from pipeline.config import PHANTOM_CONFIG, load_config
-from pipeline.stages.plan import make_plan
 from pipeline.stages.scan import open_scan_file, prepare, scan_to_file
 from pipeline.store import StoreError
 from pipeline.store.scan import read_scan
+from tests.planned_phantom import planned_phantom
 
 ENERGY_TOL_J = 1e-6
 POWER_TOL_W = 1e-6
@@ -40,11 +38,7 @@ def _config(**sections):
 
 @pytest.fixture(scope="module")
 def world():
-    cfg = _config()
-    tissue = load_tissue_model(cfg)
-    truth = true_base_T_phantom(cfg.placement)
-    plan = make_plan(tissue.surface_vertices_m, tissue.surface_faces, cfg.plan, truth, true_base_T_phantom=truth)
-    return tissue, truth, plan
+    return planned_phantom(_config())
 
 
 def _scan(world, tmp_path=None, **sections):

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
 from pipeline.config import PHANTOM_CONFIG, load_config
-from pipeline.experiment import ExperimentParams, run_experiment
-from pipeline.params import build, to_dict
+from pipeline.experiment import run_experiment
+from pipeline.params import with_command_line
 
 HELP = "run an experiment (paper: four paths x without/with servo x repetitions) -> DIR/table.json"
 
@@ -29,9 +28,7 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     overrides = {"workers": args.workers, "repetitions": args.repetitions,
                  "paths": tuple(args.paths) if args.paths else None}
-    table = {**to_dict(config.experiment), **{k: v for k, v in overrides.items() if v is not None}}
-    params = build(ExperimentParams, table, "the command line", "experiment")
-    config = dataclasses.replace(config, experiment=params)
-    result = run_experiment(config, args.out, params, scheduler=args.scheduler)
+    config = with_command_line(config, "experiment", overrides)
+    result = run_experiment(config, args.out, config.experiment, scheduler=args.scheduler)
     print(json.dumps(result, indent=2))
     return 0

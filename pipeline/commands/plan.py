@@ -8,18 +8,17 @@ identity unless ``--base-T-phantom`` gives it. Options override the config's ``[
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 
-from acquisition.planning import PATH_KINDS, PlanParams
+from acquisition.planning import PATH_KINDS
 from acquisition.surface_io import UNIT_SCALE, load_surface
 from pipeline import se3
 from pipeline.config import load_config
 from pipeline.errors import InputError
-from pipeline.params import build, to_dict
+from pipeline.params import with_command_line
 from pipeline.stages import plan as plan_stage
 
 HELP = "plan the probe path on a tissue surface (config's tissue model, or --surface FILE) -> plan.h5"
@@ -51,8 +50,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = {"path": args.path, "ray_direction": args.ray_direction, "variant": args.variant,
                  "waypoint_spacing_m": _mm_to_m(args.waypoint_spacing_mm),
                  "line_spacing_m": _mm_to_m(args.line_spacing_mm), "drop_misses": args.drop_misses or None}
-    table = {**to_dict(config.plan), **{k: v for k, v in overrides.items() if v is not None}}
-    config = dataclasses.replace(config, plan=build(PlanParams, table, "the command line", "plan"))
+    config = with_command_line(config, "plan", overrides)
     base_T_phantom = None
     if args.base_T_phantom is not None:
         base_T_phantom = read_pose(args.base_T_phantom, UNIT_SCALE[args.units])

@@ -8,7 +8,6 @@ error (simulation truth) come from ``--landmarks`` (JSON name -> [x, y, z] mm, o
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -18,9 +17,8 @@ from acquisition.surface_io import UNIT_SCALE, load_surface
 from pipeline.commands.plan import read_pose
 from pipeline.config import load_config
 from pipeline.errors import InputError
-from pipeline.params import build, to_dict
+from pipeline.params import with_command_line
 from pipeline.stages import register as register_stage
-from registration.register import RegisterParams
 
 HELP = "register the scan's skin contact points to the MRI skin mesh -> registration.json + report"
 
@@ -69,8 +67,7 @@ def read_landmarks(path: Path) -> dict[str, np.ndarray]:
 def run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     overrides = {"start": args.start, "correct_indentation": False if args.no_indentation else None}
-    table = {**to_dict(config.register), **{k: v for k, v in overrides.items() if v is not None}}
-    config = dataclasses.replace(config, register=build(RegisterParams, table, "the command line", "register"))
+    config = with_command_line(config, "register", overrides)
     surface = load_surface(args.mri, args.units) if args.mri is not None else None
     base_T_phantom = read_pose(args.base_T_phantom, UNIT_SCALE[args.units]) if args.base_T_phantom is not None else None
     landmarks = read_landmarks(args.landmarks) if args.landmarks is not None else None

@@ -8,7 +8,6 @@ faster ellipsoidal breast). Writes ``montecarlo.json`` and ``montecarlo.png`` in
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -18,12 +17,12 @@ from acquisition.surface_io import UNIT_SCALE, load_surface
 from pipeline.commands.register import read_landmarks
 from pipeline.config import load_config
 from pipeline.errors import InputError
-from pipeline.params import build, to_dict
+from pipeline.params import with_command_line
 from pipeline.progress import say
 from pipeline.store.plan import read_plan
 from pipeline.store.scan import read_scan
 from registration.montecarlo import montecarlo_figure, run_montecarlo
-from registration.register import RegisterParams, scan_contacts
+from registration.register import scan_contacts
 from registration.skin_target import SkinTarget
 from registration.synthetic_scan import default_case
 
@@ -50,9 +49,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {"montecarlo_trials": args.trials,
                  "montecarlo_translation_m": None if args.max_translation_mm is None else args.max_translation_mm * 1e-3,
                  "montecarlo_rotation_deg": args.max_rotation_deg}
-    table = {**to_dict(config.register), **{k: v for k, v in overrides.items() if v is not None}}
-    params = build(RegisterParams, table, "the command line", "register")
-    config = dataclasses.replace(config, register=params)
+    config = with_command_line(config, "register", overrides)
+    params = config.register
     rng = np.random.default_rng(config.seed)
     if args.scan is None:
         case = default_case(rng, args.synthetic or "mri")

@@ -6,12 +6,10 @@ Refuses to overwrite a finished scan unless ``--force``; an interrupted scan's f
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
-from acquisition.servo import ServoParams
 from pipeline.config import load_config
-from pipeline.params import build, to_dict
+from pipeline.params import with_command_line
 from pipeline.stages import scan as scan_stage
 
 HELP = "scan a plan with the SAIP-driven robot and the confidence-map servo -> scan.h5"
@@ -30,7 +28,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     overrides = {"enabled": False if args.no_servo else None, "controller": args.controller}
-    table = {**to_dict(config.servo), **{k: v for k, v in overrides.items() if v is not None}}
-    config = dataclasses.replace(config, servo=build(ServoParams, table, "the command line", "servo"))
+    config = with_command_line(config, "servo", overrides)
     scan_stage.run(config, args.out, plan_file=args.plan, force=args.force)
     return 0
