@@ -7,15 +7,19 @@ dissection: the grid is cut by whole rows or columns into halves, recursively, d
 a line is a separator of an 8-connected grid) and computes the multifrontal structure once: for every
 node of the dissection tree its front (the node's own unknowns, then the ring of grid points around
 its rectangle, which belong to ancestor separators), where each matrix entry lands in which front, and
-how each child's update matrix adds into its parent's front (in runs of consecutive rows). A numeric
-factorisation then only fills fronts and calls LAPACK/BLAS on them (``dpotrf``, ``dtrsm``, ``dsyrk``
-from SciPy's Cython bindings, called from numba; even on fronts of 20-40 unknowns they beat plain numba
-loops 2-5x), with the forward substitution done node by node while the node's front is in cache; the
-backward substitution runs over the stored factor columns.
+every piece of the extend-adds (a run of consecutive rows of one column of a child's update matrix and
+where it lands in its parent's front). A numeric factorisation then only fills fronts and calls
+LAPACK/BLAS on them (``dpotrf``, ``dtrsm``, ``dsyrk`` from SciPy's Cython bindings, called from numba;
+even on fronts of 20-40 unknowns they beat plain numba loops 2-5x).
+
+The right-hand side rides along as one extra row at the bottom of every front (the Cholesky factor of
+[[A, b], [b^T, *]] ends in the row (L^-1 b)^T): the forward substitution is done by the same BLAS calls
+and extend-adds as the factorisation, and only the backward substitution runs separately, over the
+stored factor columns.
 
 Cost on the confidence maps' 143 x 100 grid: about 31 Mflop per factorisation, 60 % of it in the 60
 largest fronts (which BLAS runs at ~20 Gflop/s on one core); the rest goes to some 1600 small fronts,
-the extend-adds and the substitutions.
+whose time is mostly per-call overhead, and to the extend-adds (~80 000 pieces of ~9 values).
 """
 
 from __future__ import annotations
@@ -57,7 +61,7 @@ class GridCholesky:
     shape : (h, w) grid of unknowns, h, w >= 1; unknown (r, c) has index r * w + c.
 
     :meth:`solve` factors one matrix of the pattern and solves one system with it; ``flops`` is the
-    floating-point operation count of one factorisation.
+    floating-point operation count of one factorisation (the right-hand side row included).
     """
 
     def __init__(self, shape: tuple[int, int]):
@@ -68,28 +72,34 @@ class GridCholesky:
         nodes = []  # (rectangle (r0, r1, c0, c1), own unknowns, children indices), in postorder
         _dissect(0, h, 0, w, w, nodes)
         n = h * w
+        rhs_row = n  # the right-hand side's row: the last row of every front, after every unknown
         n_nodes = len(nodes)
         own_sizes = np.array([len(own) for _, own, _ in nodes], np.int64)
         order = np.concatenate([own for _, own, _ in nodes])
-        position = np.empty(n, np.int64)
+        position = np.empty(n + 1, np.int64)
         position[order] = np.arange(n)
-        node_of = np.repeat(np.arange(n_nodes), own_sizes)[position]  # the node eliminating each unknown
-        fronts = [np.concatenate((own, _ring(rectangle, h, w, position))) for rectangle, own, _ in nodes]
+        position[rhs_row] = n
+        node_of = np.repeat(np.arange(n_nodes), own_sizes)[position[:n]]  # the node eliminating each unknown
+        fronts = [np.concatenate((own, _ring(rectangle, h, w, position), [rhs_row])) for rectangle, own, _ in nodes]
         sizes = np.array([len(front) for front in fronts], np.int64)
         updates = sizes - own_sizes
-        front_index = np.concatenate(fronts)  # global unknowns of every front, front after front
+        front_index = np.concatenate(fronts)  # grid unknowns of every front, front after front
         front_start = np.concatenate(([0], np.cumsum(sizes)))
-        lookup = _FrontLookup(front_index, sizes, n)
-        # Factor columns of node i: own_sizes[i] columns of sizes[i] entries, column-major, at factor_start[i].
+        lookup = _FrontLookup(front_index, sizes, n + 1)
+        # One workspace: the factor columns of node i (own_sizes[i] columns of sizes[i] entries,
+        # column-major) at factor_start[i], then the update matrices (updates[i] ** 2 entries each,
+        # column-major, lower triangle used) at update_base[i], sharing memory as their lifetimes allow.
         factor_start = np.concatenate(([0], np.cumsum(own_sizes * sizes)))
         children_of = [children for _, _, children in nodes]
         update_start, peak = _place_updates(updates, children_of)
+        update_base = factor_start[-1] + update_start
         # Where each matrix entry goes: (column, row) = (earlier, later unknown) in the front of the node
-        # eliminating the earlier one. Values are indexed as [diagonal (n), conductances (4n)].
+        # eliminating the earlier one; the right-hand side's entries go to the rhs row. Values are
+        # indexed as [diagonal (n), -conductances (4n), rhs (n)].
         unknowns = np.arange(n)
-        entry_node, entry_dst, entry_src, entry_sign = [node_of], [], [unknowns], [np.ones(n)]
-        diagonal_local = lookup(node_of, unknowns)
-        entry_dst.append(diagonal_local * sizes[node_of] + diagonal_local)
+        entry_node, entry_dst, entry_src = [node_of, node_of], [], [unknowns, 5 * n + unknowns]
+        local = lookup(node_of, unknowns)
+        entry_dst += [local * sizes[node_of] + local, local * sizes[node_of] + sizes[node_of] - 1]
         rows, cols = np.divmod(unknowns, w)
         for k, dr, dc in DIRECTIONS:
             inside = (rows + dr >= 0) & (rows + dr < h) & (cols + dc >= 0) & (cols + dc < w)
@@ -101,45 +111,23 @@ class GridCholesky:
             entry_node.append(node)
             entry_dst.append(lookup(node, earlier) * sizes[node] + lookup(node, later))
             entry_src.append(n + k * n + v)
-            entry_sign.append(-np.ones(len(v)))
         entry_node = np.concatenate(entry_node)
         by_node = np.argsort(entry_node, kind="stable")
         self._entry_start = np.concatenate(([0], np.cumsum(np.bincount(entry_node, minlength=n_nodes))))
-        self._entry_dst = np.concatenate(entry_dst)[by_node]
+        self._entry_dst = (np.concatenate(entry_dst) + factor_start[entry_node])[by_node]
         self._entry_src = np.concatenate(entry_src)[by_node]
-        self._entry_sign = np.concatenate(entry_sign)[by_node]
-        # Extend-add maps: the rows of each child's update matrix in its parent's front, cut into runs of
-        # consecutive parent rows (none crossing from the parent's own columns into its update block).
-        children = np.array([c for cs in children_of for c in cs], np.int64)
-        parents = np.repeat(np.arange(n_nodes), [len(cs) for cs in children_of])
-        lengths = updates[children]
-        relative_start = np.concatenate(([0], np.cumsum(lengths)))
-        pair = np.repeat(np.arange(len(children)), lengths)
-        within = np.arange(relative_start[-1]) - relative_start[pair]
-        ring_rows = front_index[front_start[children][pair] + own_sizes[children][pair] + within]
-        relative = lookup(parents[pair], ring_rows)
-        cut = within == 0
-        cut[1:] |= (np.diff(relative) != 1) | (relative[1:] == own_sizes[parents[pair]][1:])
-        run_pair = np.concatenate((pair[cut], np.arange(len(children))))
-        run_value = np.concatenate((within[cut], lengths))
-        by_pair = np.lexsort((run_value, run_pair))
-        self._runs = run_value[by_pair]
-        self._run_start = np.concatenate(([0], np.cumsum(np.bincount(run_pair, minlength=len(children)))))
-        self._child_start = np.concatenate(([0], np.cumsum([len(cs) for cs in children_of]))).astype(np.int64)
-        self._children = children
-        self._relative = relative
-        self._relative_start = relative_start
+        self._pieces = _extend_add_pieces(children_of, front_index, front_start, sizes, own_sizes, factor_start,
+                                          update_base, lookup)
         self._sizes, self._own_sizes = sizes, own_sizes
         self._factor_start = factor_start.astype(np.int64)
-        self._update_start = update_start
+        self._update_base = update_base.astype(np.int64)
         self._front_index = front_index
         self._front_start = front_start
-        self._factor_values = np.zeros(int(factor_start[-1]))
-        self._updates = np.zeros(max(peak, 1))
+        self._work = np.zeros(int(factor_start[-1]) + max(peak, 1))
         self._local = np.zeros(int(sizes.max()))
-        self._values = np.zeros(5 * n)
+        self._values = np.zeros(6 * n)
         self._ints = np.zeros(4, np.int32)
-        self._doubles = np.zeros(2)
+        self._doubles = np.zeros(3)
         self.flops = float(np.sum(own_sizes ** 3 / 3 + own_sizes ** 2 * updates + own_sizes * updates ** 2))
 
     def solve(self, diagonal: np.ndarray, conductances: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -152,25 +140,21 @@ class GridCholesky:
             :data:`DIRECTIONS`; entries whose neighbour lies off the grid are ignored.
         rhs : (h, w) array.
 
-        Returns the (h, w) solution. The forward substitution runs inside the factorisation, node by
-        node while its front is in cache; the backward one follows. Raises NotPositiveDefiniteError if
-        a pivot is not positive.
+        Returns the (h, w) solution. Raises NotPositiveDefiniteError if a pivot is not positive.
         """
         n = self.shape[0] * self.shape[1]
         self._values[:n] = np.ravel(diagonal)
-        self._values[n:] = np.ravel(conductances)
-        x = np.array(rhs, dtype=np.float64).reshape(n)
-        failed = _factor_forward(x, self._values, self._entry_start, self._entry_dst, self._entry_src,
-                                 self._entry_sign, self._child_start, self._children, self._relative,
-                                 self._relative_start, self._runs, self._run_start, self._sizes,
-                                 self._own_sizes, self._factor_start, self._update_start, self._front_index,
-                                 self._front_start, self._factor_values, self._updates, self._local,
-                                 self._ints, self._doubles, _CHARS, _DPOTRF, _DTRSM, _DSYRK)
+        np.negative(np.ravel(conductances), out=self._values[n:5 * n])
+        self._values[5 * n:] = np.ravel(rhs)
+        failed = _factor(self._work, self._values, self._entry_start, self._entry_dst, self._entry_src,
+                         *self._pieces, self._sizes, self._own_sizes, self._factor_start, self._update_base,
+                         self._ints, self._doubles, _CHARS, _DPOTRF, _DTRSM, _DSYRK)
         if failed >= 0:
             raise NotPositiveDefiniteError(f"matrix is not positive definite (a pivot of dissection node "
                                            f"{failed} is <= 0); check the diagonal and conductances")
-        _backward(x, self._factor_values, self._factor_start, self._front_index, self._front_start,
-                  self._sizes, self._own_sizes, self._local)
+        x = np.empty(n)
+        _backward(x, self._work, self._factor_start, self._front_index, self._front_start, self._sizes,
+                  self._own_sizes, self._local)
         return x.reshape(self.shape)
 
 
@@ -198,103 +182,109 @@ def _dissect(r0: int, r1: int, c0: int, c1: int, width: int, nodes: list) -> int
     return len(nodes) - 1
 
 
-@numba.njit(**_NJIT)
-def _partial_cholesky(columns, f, s, update, ints, doubles, chars, dpotrf, dtrsm, dsyrk):
-    """Eliminate the s own unknowns of a front by LAPACK dpotrf, BLAS dtrsm and dsyrk.
+def _extend_add_pieces(children_of, front_index, front_start, sizes, own_sizes, factor_start, update_base,
+                       lookup) -> tuple[np.ndarray, ...]:
+    """The extend-adds as pieces: (bounds, source, destination, length), workspace offsets.
 
-    ``columns`` holds the front's first s columns (column-major, f rows, lower triangle), ``update``
-    its trailing (f - s) x (f - s) block (lower triangle). On return ``columns`` holds the factor's
-    columns and ``update`` the Schur complement; False if a pivot is not positive.
+    A piece is one run of consecutive rows of one column of a child's update matrix (lower triangle)
+    that lands on consecutive rows of one column of the parent's front. The pieces of parent i are
+    bounds[2 i]:bounds[2 i + 1] (into the parent's own columns: added before its elimination) and
+    bounds[2 i + 1]:bounds[2 i + 2] (into its update matrix: added after the dsyrk that overwrites it).
+    The children's rhs-row diagonal entries are left out (never used).
     """
-    ints[0], ints[1], ints[2], ints[3] = s, f, f - s, 0
-    lower, no, transposed, right = chars[0:].ctypes, chars[1:].ctypes, chars[2:].ctypes, chars[3:].ctypes
-    dpotrf(lower, ints[0:].ctypes, columns.ctypes, ints[1:].ctypes, ints[3:].ctypes)
-    if ints[3] != 0:
-        return False
-    if f > s:
-        doubles[0], doubles[1] = 1.0, -1.0
-        below = columns[s:]
-        dtrsm(right, lower, transposed, no, ints[2:].ctypes, ints[0:].ctypes, doubles[0:].ctypes,
-               columns.ctypes, ints[1:].ctypes, below.ctypes, ints[1:].ctypes)
-        dsyrk(lower, no, ints[2:].ctypes, ints[0:].ctypes, doubles[1:].ctypes, below.ctypes, ints[1:].ctypes,
-               doubles[0:].ctypes, update.ctypes, ints[2:].ctypes)
-    return True
+    n_nodes = len(sizes)
+    children = np.array([c for cs in children_of for c in cs], np.int64)
+    parents = np.repeat(np.arange(n_nodes), [len(cs) for cs in children_of])
+    if len(children) == 0:
+        return np.zeros(2 * n_nodes + 1, np.int64), *(np.zeros(0, np.int64),) * 3
+    lengths = sizes[children] - own_sizes[children]
+    relative_start = np.concatenate(([0], np.cumsum(lengths)))
+    pair = np.repeat(np.arange(len(children)), lengths)
+    within = np.arange(relative_start[-1]) - relative_start[pair]
+    relative = lookup(parents[pair], front_index[front_start[children][pair] + own_sizes[children][pair] + within])
+    # runs [first, end) of consecutive parent rows, in child-local update rows
+    cut = np.flatnonzero((within == 0) | np.concatenate(([True], np.diff(relative) != 1)))
+    run_first = within[cut]
+    run_end = np.append(cut[1:], len(within)) - cut + run_first
+    run_pair = pair[cut]
+    # one piece per (run, column jc < run end), its rows from max(run first, jc), rhs diagonal left out
+    columns = np.minimum(run_end, lengths[run_pair] - 1)
+    piece_run = np.repeat(np.arange(len(cut)), columns)
+    jc = np.arange(len(piece_run)) - np.repeat(np.cumsum(columns) - columns, columns)
+    first = np.maximum(run_first[piece_run], jc)
+    length = run_end[piece_run] - first
+    t = run_pair[piece_run]
+    child, parent = children[t], parents[t]
+    uc = lengths[t]
+    source = update_base[child] + jc * uc + first
+    column = relative[relative_start[t] + jc]
+    row = relative[relative_start[t] + first]
+    s, f = own_sizes[parent], sizes[parent]
+    into_update = column >= s
+    destination = np.where(into_update, update_base[parent] + (column - s) * (f - s) + row - s,
+                           factor_start[parent] + column * f + row)
+    key = 2 * parent + into_update
+    by_key = np.argsort(key, kind="stable")
+    bounds = np.concatenate(([0], np.cumsum(np.bincount(key, minlength=2 * n_nodes))))
+    return bounds, source[by_key], destination[by_key], length[by_key]
 
 
 @numba.njit(**_NJIT)
-def _factor_forward(x, values, entry_start, entry_dst, entry_src, entry_sign, child_start, children,
-                    relative, relative_start, runs, run_start, sizes, own_sizes, factor_start, update_start,
-                    front_index, front_start, factor_values, updates, local, ints, doubles, chars,
-                    dpotrf, dtrsm, dsyrk):
-    """Multifrontal numeric factorisation over the nodes in postorder, each node's part of the forward
-    substitution L y = x (in place in x) right after it; -1, or the node whose pivot failed.
+def _add_pieces(work, source, destination, length, first, last):
+    for p in range(first, last):
+        src, dst = source[p], destination[p]
+        for k in range(length[p]):
+            work[dst + k] += work[src + k]
+
+
+@numba.njit(**_NJIT)
+def _factor(work, values, entry_start, entry_dst, entry_src, bounds, source, destination, length, sizes,
+            own_sizes, factor_start, update_base, ints, doubles, chars, dpotrf, dtrsm, dsyrk):
+    """Multifrontal numeric factorisation over the nodes in postorder, the right-hand side's row
+    included (so the forward substitution is done too); -1, or the node whose pivot failed.
 
     A node's front is split in two: its first s columns are assembled in place in the factor storage,
-    its trailing block (the update matrix its parent adds) in ``updates``.
+    its trailing block (the update matrix its parent adds) is written by dsyrk, then the children's
+    contributions to it are added.
     """
+    lower, no, transposed, right = chars[0:].ctypes, chars[1:].ctypes, chars[2:].ctypes, chars[3:].ctypes
+    doubles[0], doubles[1], doubles[2] = 1.0, -1.0, 0.0
     for i in range(len(sizes)):
         f = sizes[i]
         s = own_sizes[i]
-        u = f - s
-        columns = factor_values[factor_start[i]:factor_start[i] + s * f]
-        update = updates[update_start[i]:update_start[i] + u * u]
+        columns = work[factor_start[i]:factor_start[i] + s * f]
+        update = work[update_base[i]:]
         columns[:] = 0.0
-        update[:] = 0.0
         for e in range(entry_start[i], entry_start[i + 1]):
-            columns[entry_dst[e]] += entry_sign[e] * values[entry_src[e]]
-        for t in range(child_start[i], child_start[i + 1]):
-            child = children[t]
-            uc = sizes[child] - own_sizes[child]
-            source = updates[update_start[child]:update_start[child] + uc * uc]
-            rel = relative[relative_start[t]:relative_start[t + 1]]
-            run = runs[run_start[t]:run_start[t + 1]]  # boundaries of runs of consecutive rel values
-            q = 0
-            for jc in range(uc):
-                while run[q + 1] <= jc:
-                    q += 1
-                col = rel[jc]
-                if col < s:
-                    target = columns[col * f:(col + 1) * f]
-                    shift = 0
-                else:
-                    target = update[(col - s) * u:(col - s + 1) * u]
-                    shift = s
-                first = jc
-                for p in range(q, len(run) - 1):
-                    last = run[p + 1]
-                    row = rel[first] - shift - first
-                    for ir in range(first, last):
-                        target[row + ir] += source[jc * uc + ir]
-                    first = last
-        if not _partial_cholesky(columns, f, s, update, ints, doubles, chars, dpotrf, dtrsm, dsyrk):
+            work[entry_dst[e]] += values[entry_src[e]]
+        _add_pieces(work, source, destination, length, bounds[2 * i], bounds[2 * i + 1])
+        ints[0], ints[1], ints[2], ints[3] = s, f, f - s, 0
+        dpotrf(lower, ints[0:].ctypes, columns.ctypes, ints[1:].ctypes, ints[3:].ctypes)
+        if ints[3] != 0:
             return i
-        index = front_index[front_start[i]:front_start[i] + f]
-        for k in range(f):
-            local[k] = x[index[k]]
-        for k in range(s):
-            column = columns[k * f:(k + 1) * f]
-            value = local[k] / column[k]
-            local[k] = value
-            for row in range(k + 1, f):
-                local[row] -= column[row] * value
-        for k in range(f):
-            x[index[k]] = local[k]
+        below = columns[s:]
+        dtrsm(right, lower, transposed, no, ints[2:].ctypes, ints[0:].ctypes, doubles[0:].ctypes,
+              columns.ctypes, ints[1:].ctypes, below.ctypes, ints[1:].ctypes)
+        dsyrk(lower, no, ints[2:].ctypes, ints[0:].ctypes, doubles[1:].ctypes, below.ctypes, ints[1:].ctypes,
+              doubles[2:].ctypes, update.ctypes, ints[2:].ctypes)
+        _add_pieces(work, source, destination, length, bounds[2 * i + 1], bounds[2 * i + 2])
     return -1
 
 
 @numba.njit(**_NJIT)
-def _backward(x, factor_values, factor_start, front_index, front_start, sizes, own_sizes, local_buffer):
-    """x <- L^-T x over the nodes in reverse postorder (the backward substitution)."""
+def _backward(x, work, factor_start, front_index, front_start, sizes, own_sizes, local_buffer):
+    """x = L^-T y over the nodes in reverse postorder (the backward substitution); y is the factor's
+    rhs row, the last entry of every factor column."""
     for i in range(len(sizes) - 1, -1, -1):
         f, s, start = sizes[i], own_sizes[i], factor_start[i]
-        index = front_index[front_start[i]:front_start[i] + f]
-        local = local_buffer[:f]
-        for k in range(f):
+        index = front_index[front_start[i]:front_start[i] + f - 1]
+        local = local_buffer[:f - 1]
+        for k in range(s, f - 1):
             local[k] = x[index[k]]
         for k in range(s - 1, -1, -1):
-            column = factor_values[start + k * f:start + (k + 1) * f]
-            acc = local[k]
-            for row in range(k + 1, f):
+            column = work[start + k * f:start + (k + 1) * f]
+            acc = column[f - 1]
+            for row in range(k + 1, f - 1):
                 acc -= column[row] * local[row]
             local[k] = acc / column[k]
         for k in range(s):

@@ -36,7 +36,8 @@ def laplacian_system(shape, rng, grounding=1e-3):
     return degree + grounding * rng.random(shape) + 1e-9, conductances
 
 
-@pytest.mark.parametrize("shape", [(1, 1), (1, 70), (45, 1), (3, 12), (7, 9), (20, 31), (64, 17)])
+@pytest.mark.parametrize("shape", [(1, 1), (1, 2), (2, 1), (2, 2), (1, 70), (45, 1), (3, 12), (7, 9), (11, 5),
+                                   (20, 31), (64, 17)])
 def test_solves_like_scipy(shape):
     rng = np.random.default_rng(sum(shape))
     diagonal, conductances = laplacian_system(shape, rng)
