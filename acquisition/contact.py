@@ -11,6 +11,12 @@ facets and for motion along the normal; after a slide d on a surface of curvatur
 ~ d^2 / (2 r) on a smooth surface and ~ d e / r on facets of size e: 0.04-0.1 mm at the default 2 mm on a
 50-80 mm radius).
 
+Far from the skin no query is made and the wrench is exactly zero: while every face point is provably
+outside the tissue, either outside the skin's bounding box or closer to where it was last queried than
+its distance to the skin then (for a point that query found above its nearest triangle's plane, hence
+outside), no point can touch the skin. During the approach and the retract the probe therefore queries
+only when it comes near (a query costs 1-6 ms there, the tangent-plane evaluation a few microseconds).
+
 Force (per point, on the probe):
 
 - normal: flat-punch indentation (Sneddon): a rigid flat punch of contact radius ``a`` pressed ``delta``
@@ -56,7 +62,7 @@ class ContactParams:
     elevation_points: int = param(3, lo=1, hi=16, doc="face sample points across the elevation per scan line")
     requery_distance_m: float = param(2e-3, lo=0.0, hi=0.01,
                                       doc="motion along the surface that triggers a new nearest-point query, "
-                                          "m (0: query at every evaluation)")
+                                          "m (0: query at every evaluation near the skin)")
     contact_ramp_m: float = param(2e-4, lo=1e-6, hi=0.005,
                                   doc="penetration over which a point counts fully into the contact area, m")
 
@@ -107,17 +113,24 @@ def flange_wrench(base_T_flange: np.ndarray, base_T_phantom: np.ndarray, base_T_
     return np.concatenate([Rf @ force, Rf @ torque])
 
 
+# A face point counts as clear of the skin only by more than this (m): float32 rounding of the queries.
+_CLEARANCE_MARGIN_M = 1e-6
+
+
 @numba.njit(cache=True, fastmath=True)
 def _contact_kernel(points, R_probe, p_probe, w_base, v_base, R_phantom, p_phantom, nearest, normal, queried_at,
-                    coefficients, x, depth, wrench):
+                    clearance, box, coefficients, x, depth, wrench):
     """One contact evaluation in a single pass over the face points (it runs every physics step).
 
     The probe pose (R_probe, p_probe) and velocity (w, v of its origin) are in the base frame, the tissue
     pose (R_phantom, p_phantom) too. Fills the face points in the phantom frame ``x`` (N, 3), their
     penetration ``depth`` (N,) and ``wrench`` (force, moment about the probe origin, base coordinates, (6,)).
-    Returns False if a face point has moved more than ``requery`` along the surface from where its nearest
-    surface point was queried (the caller then queries again and repeats). Every point force is proportional to the shared
-    punch stiffness k, which is known only after the pass, so the sums are taken for k = 1 and scaled.
+    If every face point is clear of the skin (outside the skin's bounding box ``box`` (2, 3) = (min, max),
+    or nearer to where it was queried than its ``clearance`` (N,), its distance to the skin then for a point
+    the query found outside, else -1), depth and wrench are zero. Otherwise returns False if a face point
+    has moved more than ``requery`` along the surface from where its nearest surface point was queried (the
+    caller then queries again and repeats). Every point force is proportional to the shared punch
+    stiffness k, which is known only after the pass, so the sums are taken for k = 1 and scaled.
     """
     requery, point_area, e_star, alpha, mu, v_slip, ramp = (coefficients[0], coefficients[1], coefficients[2],
                                                             coefficients[3], coefficients[4], coefficients[5],
@@ -133,12 +146,25 @@ def _contact_kernel(points, R_probe, p_probe, w_base, v_base, R_phantom, p_phant
             w[a] += R_phantom[b, a] * w_base[b]
             for c in range(3):
                 R[a, b] += R_phantom[c, a] * R_probe[c, b]
+    clear = True
+    for i in range(points.shape[0]):
+        for a in range(3):
+            x[i, a] = R[a, 0] * points[i, 0] + R[a, 1] * points[i, 1] + R[a, 2] * points[i, 2] + t[a]
+        if clear:
+            outside_box = 0.0
+            for a in range(3):
+                outside_box = max(outside_box, box[0, a] - x[i, a], x[i, a] - box[1, a])
+            if outside_box <= _CLEARANCE_MARGIN_M:
+                sx, sy, sz = x[i, 0] - queried_at[i, 0], x[i, 1] - queried_at[i, 1], x[i, 2] - queried_at[i, 2]
+                clear = np.sqrt(sx * sx + sy * sy + sz * sz) < clearance[i] - _CLEARANCE_MARGIN_M
+    if clear:
+        depth[:] = 0.0
+        wrench[:] = 0.0
+        return True
     moved = 0.0
     count = 0.0
     f0 = f1 = f2 = m0 = m1 = m2 = 0.0
     for i in range(points.shape[0]):
-        for a in range(3):
-            x[i, a] = R[a, 0] * points[i, 0] + R[a, 1] * points[i, 1] + R[a, 2] * points[i, 2] + t[a]
         nx, ny, nz = normal[i, 0], normal[i, 1], normal[i, 2]
         # motion along the surface since the query (motion along the normal keeps the tangent plane exact)
         sx, sy, sz = x[i, 0] - queried_at[i, 0], x[i, 1] - queried_at[i, 1], x[i, 2] - queried_at[i, 2]
@@ -211,6 +237,8 @@ class TissueContact:
         self.probe = probe
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3d.core.Tensor(vertices_m), o3d.core.Tensor(faces.astype(np.uint32)))
+        used = vertices_m[np.unique(faces)].astype(float)
+        self._box = np.stack([used.min(axis=0), used.max(axis=0)])   # the skin's bounding box (2, 3), m
         self.face_points_shape = probe.face_points_m(params.elevation_points).shape[:2]
         self.face_points_m = probe.face_points_m(params.elevation_points).reshape(-1, 3)
         self.point_area_m2 = probe.aperture_m * probe.elevation_m / len(self.face_points_m)
@@ -224,6 +252,7 @@ class TissueContact:
                                        params.friction_velocity_m_per_s, params.contact_ramp_m])
         self._nearest = np.zeros_like(self.face_points_m)
         self._normal = np.zeros_like(self.face_points_m)
+        self._clearance = np.full(len(self.face_points_m), -1.0)
         self.queries = 0
 
     def _query(self, points_phantom: np.ndarray) -> None:
@@ -232,6 +261,9 @@ class TissueContact:
         self._nearest = result["points"].numpy().astype(float)
         self._normal = result["primitive_normals"].numpy().astype(float)
         self._queried_at = points_phantom
+        offset = points_phantom - self._nearest
+        above = np.einsum("ij,ij->i", offset, self._normal) > 0.0   # above its triangle's plane: outside
+        self._clearance = np.where(above, np.linalg.norm(offset, axis=1), -1.0)
         self.queries += 1
 
     def wrench_in_base(self, base_R_probe: np.ndarray, base_p_probe: np.ndarray, omega: np.ndarray,
@@ -243,7 +275,7 @@ class TissueContact:
         the per-point penetration is kept for :meth:`last_state`."""
         while not _contact_kernel(self.face_points_m, base_R_probe, base_p_probe, omega, velocity, base_R_phantom,
                                   base_p_phantom, self._nearest, self._normal, self._queried_at,
-                                  self._coefficients, self._points, self._depth, self._wrench):
+                                  self._clearance, self._box, self._coefficients, self._points, self._depth, self._wrench):
             self._query(self._points.copy())
         self._last_R_phantom = base_R_phantom
         return self._wrench

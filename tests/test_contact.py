@@ -104,6 +104,27 @@ def test_curved_surface_follows_the_exact_distance_within_tolerance():
     assert 3 < contact.queries < 20  # the nearest points were re-queried only when needed
 
 
+def test_away_from_the_skin_the_wrench_is_zero_without_queries():
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.08)
+    contact = TissueContact(sphere.vertices, sphere.faces, PROBE, ContactParams(requery_distance_m=2e-3))
+    exact = trimesh.proximity.ProximityQuery(sphere)
+    assert contact.evaluate(se3.make(None, [0.0, 0.0, -0.15])).normal_force_n == 0.0
+    assert contact.queries == 0  # outside the skin's bounding box: nothing to ask
+    # approach the sphere's bottom from 60 mm, drifting sideways 0.4 mm per step (20 mm in all): the
+    # tangent planes alone would need a query every 2 mm of drift
+    forces, clear = [], []
+    for k, z in enumerate(np.linspace(-0.14, -0.077, 51)):
+        T = se3.make(None, [0.01 + 0.0004 * k, 0.0, z])
+        state = contact.evaluate(T)
+        points = se3.apply(T, contact.face_points_m)
+        clear.append(exact.signed_distance(points).max() < 0.0)  # trimesh: positive inside
+        if clear[-1]:
+            assert state.normal_force_n == 0.0 and state.penetration_m.max() == 0.0
+        forces.append(state.normal_force_n)
+    assert sum(clear) > 40 and forces[-1] > 0.1  # it did reach the skin
+    assert contact.queries <= 6
+
+
 def test_flange_sensor_moves_the_moment_to_the_flange():
     state_force = np.array([1.0, 0.0, -5.0])
     model = RobotModel()
