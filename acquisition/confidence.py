@@ -118,7 +118,6 @@ def _checked(image) -> np.ndarray:
     return (a - lo) / (a.max() - lo + EPS)
 
 
-@numba.njit(**_NJIT)
 def _conductances(scaled, alpha, beta, gamma, conductances, degree, source):
     """The reference's edge conductances of the (H, W) image ``scaled`` (in [0, 1]).
 
@@ -126,9 +125,18 @@ def _conductances(scaled, alpha, beta, gamma, conductances, degree, source):
     :data:`acquisition.grid_cholesky.DIRECTIONS` (vertical, horizontal, two diagonals), 0 where that
     neighbour is off the image; degree (H, W): each pixel's summed conductance; source (H - 2, W): the
     conductance of each unknown of the first unknown row to the source row (the right-hand side).
+    The exponentials are NumPy's (SIMD, ~7x faster here than numba's scalar calls to libm).
     """
+    _edge_exponents(scaled, alpha, beta, gamma, conductances)
+    np.exp(conductances, out=conductances)
+    _degrees(conductances, degree, source)
+
+
+@numba.njit(**_NJIT)
+def _edge_exponents(scaled, alpha, beta, gamma, exponents):
+    """-beta times each edge's normalised weight (see the module docstring), -inf off the image."""
     h, w = scaled.shape
-    conductances[:] = 0.0
+    exponents[:] = -np.inf
     weighted = np.empty((h, w))
     for r in range(h):
         attenuation = 1.0 - np.exp(-alpha * (r / (h - 1)))
@@ -141,46 +149,63 @@ def _conductances(scaled, alpha, beta, gamma, conductances, degree, source):
         for c in range(w):
             if r > 0:
                 v = abs(weighted[r, c] - weighted[r - 1, c])
-                conductances[0, r, c] = v
+                exponents[0, r, c] = v
                 max_vertical = max(max_vertical, v)
             if c > 0:
                 v = abs(weighted[r, c] - weighted[r, c - 1])
-                conductances[1, r, c] = v
+                exponents[1, r, c] = v
                 max_other = max(max_other, v)
                 if r > 0:
                     v = abs(weighted[r, c] - weighted[r - 1, c - 1])
-                    conductances[2, r, c] = v
+                    exponents[2, r, c] = v
                     max_other = max(max_other, v)
                 if r < h - 1:
                     v = abs(weighted[r, c] - weighted[r + 1, c - 1])
-                    conductances[3, r, c] = v
+                    exponents[3, r, c] = v
                     max_other = max(max_other, v)
     # The reference's two min-max normalisations (the minimum is 0: its diagonal entries count), the
-    # horizontal penalty gamma on the non-vertical edges, then exp(-beta g) + the floor.
+    # horizontal penalty gamma on the non-vertical edges, times -beta.
     s1 = 1.0 / (max(max_vertical, max_other) + EPS)
     m2 = max(max_vertical * s1, max_other * s1 + gamma) if w > 1 else max_vertical * s1
     slope = -beta * s1 / (m2 + EPS)
     penalty = -beta * gamma / (m2 + EPS)
+    for r in range(h):
+        for c in range(w):
+            if r > 0:
+                exponents[0, r, c] *= slope
+            if c > 0:
+                exponents[1, r, c] = exponents[1, r, c] * slope + penalty
+                if r > 0:
+                    exponents[2, r, c] = exponents[2, r, c] * slope + penalty
+                if r < h - 1:
+                    exponents[3, r, c] = exponents[3, r, c] * slope + penalty
+
+
+@numba.njit(**_NJIT)
+def _degrees(conductances, degree, source):
+    """Add the reference's floor to the conductances exp(-beta g) of the edges on the image, sum each
+    pixel's conductances into ``degree`` and the first unknown row's ones to the source into ``source``."""
+    _, h, w = conductances.shape
     degree[:] = 0.0
     for r in range(h):
         for c in range(w):
             if r > 0:
-                g = np.exp(slope * conductances[0, r, c]) + CONDUCTANCE_FLOOR
+                g = conductances[0, r, c] + CONDUCTANCE_FLOOR
                 conductances[0, r, c] = g
                 degree[r, c] += g
                 degree[r - 1, c] += g
             if c > 0:
-                g = np.exp(slope * conductances[1, r, c] + penalty) + CONDUCTANCE_FLOOR
+                g = conductances[1, r, c] + CONDUCTANCE_FLOOR
                 conductances[1, r, c] = g
                 degree[r, c] += g
                 degree[r, c - 1] += g
                 if r > 0:
-                    g = np.exp(slope * conductances[2, r, c] + penalty) + CONDUCTANCE_FLOOR
+                    g = conductances[2, r, c] + CONDUCTANCE_FLOOR
                     conductances[2, r, c] = g
                     degree[r, c] += g
                     degree[r - 1, c - 1] += g
                 if r < h - 1:
-                    g = np.exp(slope * conductances[3, r, c] + penalty) + CONDUCTANCE_FLOOR
+                    g = conductances[3, r, c] + CONDUCTANCE_FLOOR
                     conductances[3, r, c] = g
                     degree[r, c] += g
                     degree[r + 1, c - 1] += g
