@@ -31,6 +31,9 @@ import numpy as np
 from numba.extending import get_cython_function_address
 
 LEAF_SIZE = 16  # a rectangle of at most this many unknowns is one dense block (measured: 8-32 alike)
+# Update matrices up to this order are computed by dgemm (both triangles), larger ones by dsyrk: on
+# the small fronts OpenBLAS's dgemm small-matrix path beats dsyrk 1.2-2x despite the double flops.
+GEMM_MAX_UPDATE = 96
 # Stencil directions of the conductances (k, row offset, column offset): the edge from (r, c) to
 # (r + dr, c + dc); each edge is stored once, at its lower-right end for k < 3 and lower-left for k = 3.
 DIRECTIONS = ((0, -1, 0), (1, 0, -1), (2, -1, -1), (3, 1, -1))
@@ -46,6 +49,7 @@ def _lapack(module: str, name: str, n_args: int):
 _DPOTRF = _lapack("lapack", "dpotrf", 5)
 _DTRSM = _lapack("blas", "dtrsm", 11)
 _DSYRK = _lapack("blas", "dsyrk", 10)
+_DGEMM = _lapack("blas", "dgemm", 13)
 _CHARS = np.frombuffer(b"LNTR", dtype=np.uint8).copy()  # the BLAS option letters, by pointer
 
 
@@ -148,7 +152,7 @@ class GridCholesky:
         self._values[5 * n:] = np.ravel(rhs)
         failed = _factor(self._work, self._values, self._entry_start, self._entry_dst, self._entry_src,
                          *self._pieces, self._sizes, self._own_sizes, self._factor_start, self._update_base,
-                         self._ints, self._doubles, _CHARS, _DPOTRF, _DTRSM, _DSYRK)
+                         self._ints, self._doubles, _CHARS, _DPOTRF, _DTRSM, _DSYRK, _DGEMM)
         if failed >= 0:
             raise NotPositiveDefiniteError(f"matrix is not positive definite (a pivot of dissection node "
                                            f"{failed} is <= 0); check the diagonal and conductances")
@@ -239,7 +243,7 @@ def _add_pieces(work, source, destination, length, first, last):
 
 @numba.njit(**_NJIT)
 def _factor(work, values, entry_start, entry_dst, entry_src, bounds, source, destination, length, sizes,
-            own_sizes, factor_start, update_base, ints, doubles, chars, dpotrf, dtrsm, dsyrk):
+            own_sizes, factor_start, update_base, ints, doubles, chars, dpotrf, dtrsm, dsyrk, dgemm):
     """Multifrontal numeric factorisation over the nodes in postorder, the right-hand side's row
     included (so the forward substitution is done too); -1, or the node whose pivot failed.
 
@@ -265,8 +269,13 @@ def _factor(work, values, entry_start, entry_dst, entry_src, bounds, source, des
         below = columns[s:]
         dtrsm(right, lower, transposed, no, ints[2:].ctypes, ints[0:].ctypes, doubles[0:].ctypes,
               columns.ctypes, ints[1:].ctypes, below.ctypes, ints[1:].ctypes)
-        dsyrk(lower, no, ints[2:].ctypes, ints[0:].ctypes, doubles[1:].ctypes, below.ctypes, ints[1:].ctypes,
-              doubles[2:].ctypes, update.ctypes, ints[2:].ctypes)
+        if f - s <= GEMM_MAX_UPDATE:
+            dgemm(no, transposed, ints[2:].ctypes, ints[2:].ctypes, ints[0:].ctypes, doubles[1:].ctypes,
+                  below.ctypes, ints[1:].ctypes, below.ctypes, ints[1:].ctypes, doubles[2:].ctypes, update.ctypes,
+                  ints[2:].ctypes)
+        else:
+            dsyrk(lower, no, ints[2:].ctypes, ints[0:].ctypes, doubles[1:].ctypes, below.ctypes, ints[1:].ctypes,
+                  doubles[2:].ctypes, update.ctypes, ints[2:].ctypes)
         _add_pieces(work, source, destination, length, bounds[2 * i + 1], bounds[2 * i + 2])
     return -1
 
