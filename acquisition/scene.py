@@ -22,13 +22,15 @@ from pipeline.params import param
 
 @dataclass(frozen=True)
 class SceneParams:
-    """Bed, hole and physics step. Defaults: bed top 0.95 m above the robot base (a bed of standard
-    height on a robot base plate on the floor), the hole 0.60 m in front of the base, where the home
-    configuration holds the probe pointing up 0.10 m below the bed."""
+    """Bed, hole and physics step. Defaults: the bed's top 0.85 m above the robot base, so that its lower
+    face (0.80 m) is the plane where the default placement (:class:`acquisition.placement.PlacementParams`)
+    attaches the tissue; the hole 0.60 m in front of the base, where the home configuration holds the
+    probe pointing up into the hole. A tissue attached at another height wants ``bed_top_m`` = that
+    height + ``bed_thickness_m``."""
 
     physics_dt_s: float = param(0.001, lo=1e-4, hi=0.002,
                                 doc="MuJoCo time step, s (1 kHz; the FRI period is a whole multiple)")
-    bed_top_m: float = param(0.95, lo=0.5, hi=1.5, doc="height of the bed surface above the base, m")
+    bed_top_m: float = param(0.85, lo=0.5, hi=1.5, doc="height of the bed surface above the base, m")
     bed_thickness_m: float = param(0.05, lo=0.01, hi=0.3, doc="bed slab thickness, m")
     bed_length_m: float = param(2.0, lo=0.5, hi=3.0, doc="bed length along base x, m")
     bed_width_m: float = param(0.7, lo=0.3, hi=1.5, doc="bed width along base y, m")

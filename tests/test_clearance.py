@@ -8,9 +8,12 @@ import numpy as np
 import pytest
 
 from acquisition.clearance import BedClearance
+from acquisition.placement import true_base_T_phantom
 from acquisition.robot_model import HOME_Q, LINK_NAMES, URDF_PATH, RobotModel
 from acquisition.scene import SceneParams, bed_slabs
 from acquisition.trajectory import Phase
+from pipeline import se3
+from pipeline.config import DATA_DIR, PHANTOM_CONFIG, load_config
 
 # A bed whose solid part (the slab in front of the hole) spans x -0.1 .. 1.29 m, y +-0.75 m: over the arm.
 SOLID = dict(bed_length_m=3.0, bed_width_m=1.5, hole_center_xy_m=(1.4, 0.0), hole_size_m=0.22, bed_thickness_m=0.05)
@@ -75,6 +78,31 @@ def test_bed_slabs_surround_the_hole():
     for centre, size in slabs:   # none covers the hole's centre; all span the thickness under bed_top
         assert abs(centre[0] - cx) >= size[0] / 2 or abs(centre[1] - cy) >= size[1] / 2
         assert centre[2] + size[2] / 2 == pytest.approx(p.bed_top_m)
+
+
+@pytest.mark.parametrize("config", ["default.toml", "phantom.toml", "golden.toml"])
+def test_the_bed_lower_face_is_the_plane_the_tissue_hangs_from(config):
+    """Every shipped config (golden.toml on the built-in defaults) puts the bed's lower face at the tissue's
+    attachment plane (phantom z = 0), level, around the tissue's attachment point."""
+    cfg = load_config(DATA_DIR / "configs" / config)
+    base_T_phantom = true_base_T_phantom(cfg.placement)
+    slabs = bed_slabs(cfg.scene)
+    assert np.allclose([centre[2] - size[2] / 2 for centre, size in slabs], base_T_phantom[2, 3], atol=1e-12)
+    assert np.allclose(base_T_phantom[:3, 2], [0.0, 0.0, 1.0])                  # the plane is level
+    offset = np.abs(base_T_phantom[:2, 3] - cfg.scene.hole_center_xy_m)
+    assert np.all(offset < cfg.scene.hole_size_m / 2)
+
+
+def test_the_paper_phantom_hangs_from_the_bed_through_the_hole():
+    """The phantom's top face lies in the bed's lower face and its footprint inside the hole."""
+    from acquisition.tissue_models import load_tissue_model
+
+    cfg = load_config(PHANTOM_CONFIG)
+    tissue = load_tissue_model(cfg)
+    skin = se3.apply(true_base_T_phantom(cfg.placement), tissue.surface_vertices_m)
+    lower_face = cfg.scene.bed_top_m - cfg.scene.bed_thickness_m
+    assert skin[:, 2].max() == pytest.approx(lower_face, abs=1e-9)
+    assert np.all(np.abs(skin[:, :2] - cfg.scene.hole_center_xy_m) < cfg.scene.hole_size_m / 2)
 
 
 def test_a_link_driven_into_the_bed_is_detected():

@@ -63,12 +63,13 @@ def test_description_matches_the_data_sheet(model):
     assert 18.0 < arm_mass + 7.143 < 27.0  # the LBR Med 7 weighs about 25.5 kg, plus the probe holder
 
 
-def test_home_holds_the_probe_up_under_the_bed_hole(model):
+def test_home_holds_the_probe_up_in_the_bed_hole(model):
     params = SceneParams()
     T = model.base_T_probe(HOME_Q)
     assert T[:3, 2] @ [0, 0, 1] > np.cos(np.radians(0.01))
     assert np.allclose(T[:2, 3], params.hole_center_xy_m, atol=1e-3)
-    assert params.bed_top_m - 0.2 < T[2, 3] < params.bed_top_m
+    lower_face = params.bed_top_m - params.bed_thickness_m
+    assert lower_face - 0.2 < T[2, 3] < params.bed_top_m + 1e-3     # under the hole or in it, not above the bed
     assert np.all(np.abs(HOME_Q) < 0.7 * model.q_max)  # well away from the joint limits
     sv = np.linalg.svd(model.dynamics(HOME_Q, np.zeros(7)).jacobian, compute_uv=False)
     assert sv.min() > 0.1  # not near a singularity
