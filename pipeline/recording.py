@@ -99,10 +99,17 @@ def _scene(name: str, eye: rrb.EyeControls3D, contents: list[str], hidden: tuple
                              background=[24, 26, 30], line_grid=rrb.LineGrid3D(visible=floor_grid))
 
 
+# The plots' time axis at first: the whole scan. Left to itself, the viewer shows a recording longer than
+# 60 s as the 60 s around the time cursor.
+WHOLE_SCAN = rr.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+
+
 def _plot(entity: str, title: str) -> rrb.TimeSeriesView:
-    """A time series whose time axis zooms and pans together with every other plot's."""
+    """A time series over the whole scan. Its time axis is its own (zooming it leaves the other plots; the
+    time cursor is shared by all): the blueprint sets a view range only on an axis that is not linked to
+    the others, the range the linked axes share has no blueprint API (rerun 0.41)."""
     return rrb.TimeSeriesView(origin=f"plots/{entity}", name=title, plot_legend=rrb.Corner2D.LeftTop,
-                              axis_x=rrb.TimeAxis(link="LinkToGlobal"))
+                              axis_x=rrb.TimeAxis(link="Independent", view_range=WHOLE_SCAN))
 
 
 def blueprint(active_tab: int = 0) -> rrb.Blueprint:

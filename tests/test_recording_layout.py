@@ -20,7 +20,7 @@ from acquisition.probe import ProbeParams
 from pipeline import golden
 from pipeline.config import load_config
 from pipeline.recording import PLOTS, SCENE_ORIGIN, blueprint, merge_run, rerun_cli
-from pipeline.stages.scan import square_pixels
+from pipeline.stages.scan import executed_strips, square_pixels
 
 # The register stage is not run here (it alone would double the test's time).
 NOT_RUN = ("world/registration",)
@@ -88,6 +88,24 @@ def test_every_view_of_the_layout_shows_logged_entities(entities):
         assert under(entities, f"plots/{entity}")
 
 
+def _boundary_kind(union) -> str:
+    """The kind (CursorRelative, Absolute, Infinite) of a one-element TimeRangeBoundary union array."""
+    code = union.type_codes.to_pylist()[0]
+    return union.type.field(union.type.type_codes.index(code)).name
+
+
+def test_plots_open_on_the_whole_scan():
+    """Left to itself the viewer shows a recording longer than 60 s as the 60 s around the time cursor:
+    every plot's time axis is its own and set to the whole timeline (both ends unbounded)."""
+    plots = [view for view in views(blueprint().root_container) if isinstance(view, rrb.TimeSeriesView)]
+    assert len(plots) == len(PLOTS) + 2                  # the time-series tab and the scan tab's two
+    for view in plots:
+        axis = view.properties["TimeAxis"]
+        view_range = axis.view_range.as_arrow_array()
+        assert [_boundary_kind(view_range.field(end)) for end in ("start", "end")] == ["Infinite", "Infinite"]
+        assert axis.link.as_arrow_array().to_pylist() == [rrb.components.LinkAxis.Independent.value]
+
+
 def test_scene_holds_what_a_newcomer_needs(entities):
     needed = {"world/bed": "Boxes3D:half_sizes", "world/phantom": "Transform3D:translation",
               "world/phantom/skin": "Mesh3D:triangle_indices", "world/robot/link_3/shape": "Cylinders3D:radii",
@@ -135,3 +153,13 @@ def test_2d_views_get_pixels_as_wide_as_deep():
     assert square.shape[1] * dz == pytest.approx(probe.columns * dx, abs=dz)  # same aperture, square pixels
     expected = np.linspace(0.0, 255.0, square.shape[1])
     assert np.abs(square[0].astype(float) - expected).max() <= 0.5 + 1e-9   # linear interpolation
+
+
+def test_the_executed_path_breaks_where_no_frame_was_recorded():
+    """Two passes 4 s apart (the transit records no frames): two strips, no straight line across the gap."""
+    times = np.r_[np.arange(5) * 0.04, 4.0 + np.arange(3) * 0.04]
+    positions = np.c_[times * 0.01, np.zeros((8, 2))]
+    strips = executed_strips(positions, times, max_gap_s=2.0 / 24.0)
+    assert [len(strip) for strip in strips] == [5, 3]
+    assert np.array_equal(np.vstack(strips), positions)
+    assert executed_strips(positions[:1], times[:1], max_gap_s=0.1) == []

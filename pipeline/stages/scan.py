@@ -115,6 +115,7 @@ def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStre
             log_control(rec, row)
 
     executed: list[np.ndarray] = []
+    executed_times: list[float] = []
 
     def on_frame(frame: dict) -> None:
         write_pending()
@@ -122,14 +123,25 @@ def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStre
         if rec is not None:
             log_frame(rec, frame, loop.probe, loop.session)
             executed.append(frame["ground_truth/base_T_probe"][:3, 3])
+            executed_times.append(float(frame["time"]))
 
     with writer:
         result = loop.run(on_frame=on_frame, on_control=on_control)
         write_pending()
         writer.set_attrs({"stop_reason": result.stop_reason, **closest_bed_attrs(result)})
     if rec is not None:
-        log_scan_end(rec, np.reshape(executed, (-1, 3)), loop.session, result.duration_s)
+        strips = executed_strips(np.reshape(executed, (-1, 3)), np.array(executed_times),
+                                 max_gap_s=2.0 / loop.params.image_rate_hz)
+        log_scan_end(rec, strips, loop.session, result.duration_s)
     return result
+
+
+def executed_strips(positions_m: np.ndarray, times_s: np.ndarray, max_gap_s: float) -> list[np.ndarray]:
+    """The executed probe path, positions (N, 3) m at frame times (N,) s, as line strips broken where no
+    frame came for more than ``max_gap_s`` (the loop records no frames in the transits between passes: a
+    straight line across such a gap is no path the probe took). Strips of one point are left out."""
+    breaks = np.flatnonzero(np.diff(times_s) > max_gap_s) + 1
+    return [strip for strip in np.split(positions_m, breaks) if len(strip) > 1]
 
 
 def closest_bed_attrs(result: ScanResult) -> dict:
@@ -190,10 +202,11 @@ def log_static(rec: rr.RecordingStream, tissue, base_T_phantom: np.ndarray, sess
         rec.log(path, rr.SeriesLines(names=name, colors=_LIMIT_COLOUR, widths=1.0), static=True)
 
 
-def log_scan_end(rec: rr.RecordingStream, executed_m: np.ndarray, session: RobotSession, end_s: float) -> None:
-    """After the loop: the executed probe path (N, 3) and the SAIP limits Emax, Pmax as lines over the scan."""
-    if len(executed_m):
-        rec.log("world/scan/executed_path", rr.LineStrips3D([executed_m], colors=_EXECUTED_COLOUR, radii=0.0005),
+def log_scan_end(rec: rr.RecordingStream, executed_m: list[np.ndarray], session: RobotSession, end_s: float) -> None:
+    """After the loop: the executed probe path (strips of (N, 3) m, :func:`executed_strips`) and the SAIP
+    limits Emax, Pmax as lines over the scan."""
+    if executed_m:
+        rec.log("world/scan/executed_path", rr.LineStrips3D(executed_m, colors=_EXECUTED_COLOUR, radii=0.0005),
                 static=True)
     saip = session.controller.params
     for t in (0.0, end_s):
