@@ -15,6 +15,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 import pinocchio as pin
 
@@ -40,6 +41,28 @@ def rotor_inertias(urdf_path: Path = URDF_PATH) -> np.ndarray:
     if missing:
         raise ValueError(f"{urdf_path}: joints {missing} have no <rotor_inertia value=...>; add one per joint")
     return np.array([values[n] for n in JOINT_NAMES])
+
+
+@numba.njit(cache=True)
+def _joint_space_terms(M_upper, nle, Ag, gravity_field, dq):
+    """From pinocchio's upper triangle of M (n, n), nonlinear effects (n,), centroidal map Ag (6, n),
+    the gravity field (3,) and dq (n,): the full M, C(q, dq) dq, g(q) = -Ag_linear^T g0 (as
+    ``computeAllTerms`` forms it) and the kinetic energy 1/2 dq^T M dq."""
+    n = dq.shape[0]
+    M = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            M[i, j] = M[j, i] = M_upper[i, j]
+    gravity = np.empty(n)
+    for j in range(n):
+        gravity[j] = -(Ag[0, j] * gravity_field[0] + Ag[1, j] * gravity_field[1] + Ag[2, j] * gravity_field[2])
+    kinetic = 0.0
+    for i in range(n):
+        row = 0.0
+        for j in range(n):
+            row += M[i, j] * dq[j]
+        kinetic += dq[i] * row
+    return M, nle - gravity, gravity, 0.5 * kinetic
 
 
 @dataclass(frozen=True)
@@ -76,7 +99,8 @@ class RobotModel:
         self.data = self.model.createData()
         self.probe_frame = self.model.getFrameId("probe")
         self.flange_frame = self.model.getFrameId("flange")
-        self._lower = np.tril_indices(self.model.nv, -1)
+        self._zero = np.zeros(self.model.nv)
+        self._gravity = self.model.gravity.linear.copy()
         self._link_frames = [self.model.getFrameId(n) for n in LINK_NAMES]
         self.q_min = self.model.lowerPositionLimit.copy()
         self.q_max = self.model.upperPositionLimit.copy()
@@ -91,19 +115,20 @@ class RobotModel:
         return (ref.inverse() * self.data.oMf[frame]).homogeneous
 
     def dynamics(self, q: np.ndarray, dq: np.ndarray) -> Dynamics:
-        """Everything the controller needs at (q, dq) from one pinocchio pass (rad, rad/s)."""
+        """Everything the controller needs at (q, dq) (rad, rad/s): the composite-rigid-body pass (world
+        convention) gives M, the joint Jacobians and the centroidal map Ag, RNEA the nonlinear effects: M,
+        C dq and g bit for bit what ``computeAllTerms`` gives, without its centroidal momentum, its derivative
+        and the centre of mass, which the controller does not use."""
         m, d = self.model, self.data
         q = np.asarray(q, float)
         dq = np.asarray(dq, float)
-        pin.computeAllTerms(m, d, q, dq)  # M (upper triangle), nle, g, joint Jacobians, kinetic energy
+        pin.crba(m, d, q, pin.Convention.WORLD)      # M (upper triangle), joint Jacobians, Ag
+        nle = pin.rnea(m, d, q, dq, self._zero)      # C(q, dq) dq + g(q)
         pin.updateFramePlacement(m, d, self.probe_frame)
-        M = d.M.copy()
-        M[self._lower] = M.T[self._lower]
-        gravity = d.g.copy()
-        return Dynamics(M=M, coriolis=d.nle - gravity, gravity=gravity,
-                        base_T_probe=d.oMf[self.probe_frame].homogeneous,
+        M, coriolis, gravity, kinetic_energy = _joint_space_terms(d.M, nle, d.Ag, self._gravity, dq)
+        return Dynamics(M=M, coriolis=coriolis, gravity=gravity, base_T_probe=d.oMf[self.probe_frame].homogeneous,
                         jacobian=pin.getFrameJacobian(m, d, self.probe_frame, pin.LOCAL),
-                        kinetic_energy=0.5 * float(np.dot(dq, M.dot(dq))))
+                        kinetic_energy=kinetic_energy)
 
     def base_T_probe(self, q: np.ndarray) -> np.ndarray:
         """Probe pose (4, 4) at configuration q."""

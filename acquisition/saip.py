@@ -42,7 +42,7 @@ import numba
 import numpy as np
 
 from acquisition.robot_model import RobotModel
-from acquisition.spatial_spring import SpatialSpring
+from acquisition.spatial_spring import SpatialSpring, spring_terms
 from pipeline.params import param
 
 
@@ -86,6 +86,55 @@ def _saip_law(J, W, V, T, dq, coriolis, gravity, M, q, damping, limit_lo, limit_
         tau[j] = min(max(tau_o + g, -tau_max[j]), tau_max[j])
         tau_tank[j] = tau[j] - g
     return tau, tau_tank, lam, beta, spring_power - beta * damping_power
+
+
+@numba.njit(cache=True)
+def _measured_velocity(q, q_prev, base_T_desired, dt):
+    """(q - q_prev) / dt (7,) rad/s, and whether q and the desired pose are finite."""
+    finite = np.isfinite(q).all() and np.isfinite(base_T_desired).all()
+    return (q - q_prev) / dt, finite
+
+
+@numba.njit(cache=True)
+def _saip_step(q, dq, q_prev, tau_tank, tank, delivered, received, base_T_desired, base_T_probe, Go, Gt, Gc,
+               V_ns, tau_ns, J, coriolis, gravity, M, T, joint, constants, energy_limit, power_limit, tanks,
+               compensate_gravity):
+    """One controller period after the dynamics (steps 1-5 of the module docstring), in one call.
+
+    Books the torque held during the last period ``tau_tank`` against the tanks (``tank``, ``delivered``,
+    ``received`` (7,) updated in place) and sets ``q_prev`` to q; the spatial spring between the probe
+    pose and the desired one (4, 4) with co-stiffnesses Go, Gt, Gc plus the null-space spring (energy V_ns,
+    torque tau_ns (7,)); then :func:`_saip_law`. ``joint`` (5, 7) holds damping, the limit springs' lower
+    and upper start, dq_max and tau_max; ``constants`` the period, epsilon, the limit stiffness per inertia,
+    Emax, Pmax and the tank cap. Returns tau, its tank-routed part, lambda, beta, P_m, P_c, V and the
+    unscaled spring wrench (6,) in the probe frame."""
+    dt, eps, limit_k, max_energy, max_power, tank_max = (constants[0], constants[1], constants[2], constants[3],
+                                                          constants[4], constants[5])
+    for j in range(q.shape[0]):
+        exchanged = tau_tank[j] * (q[j] - q_prev[j])
+        delivered[j] += max(exchanged, 0.0)
+        received[j] += max(-exchanged, 0.0)
+        tank[j] = min(tank[j] - exchanged, tank_max)
+        q_prev[j] = q[j]
+    # the probe frame seen from the desired frame: R = Rd^T Rc, p = Rd^T (pc - pd)
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    for a in range(3):
+        p[a] = 0.0
+        for c in range(3):
+            p[a] += base_T_desired[c, a] * (base_T_probe[c, 3] - base_T_desired[c, 3])
+        for b in range(3):
+            R[a, b] = (base_T_desired[0, a] * base_T_probe[0, b] + base_T_desired[1, a] * base_T_probe[1, b]
+                       + base_T_desired[2, a] * base_T_probe[2, b])
+    V, W = spring_terms(R, p, Go, Gt, Gc)
+    V += V_ns
+    tau, tau_tank_new, lam, beta, motion_power = _saip_law(
+        J, W, V, T, dq, coriolis, gravity, M, q, joint[0], joint[1], joint[2], limit_k, tank, eps, joint[3], dt,
+        joint[4], energy_limit, max_energy, power_limit, max_power, tanks, compensate_gravity, tau_ns)
+    gravity_power = 0.0
+    for j in range(q.shape[0]):
+        gravity_power += gravity[j] * dq[j]
+    return tau, tau_tank_new, lam, beta, motion_power, motion_power + gravity_power, V, W
 
 
 @dataclass(frozen=True)
@@ -191,11 +240,14 @@ class SaipController:
         self.params = params
         self.spring = params.spring()
         self.damping = np.asarray(params.joint_damping_nms_per_rad, float)
-        self._limit_lo = model.q_min + params.joint_limit_margin_rad
-        self._limit_hi = model.q_max - params.joint_limit_margin_rad
         # joint-limit springs of stiffness M_nn (2 pi f)^2: every joint's limit mode has the frequency f,
         # well below the control rate, whatever the joint's inertia
-        self._limit_stiffness_per_inertia = (2 * np.pi * params.joint_limit_frequency_hz) ** 2
+        limit_stiffness_per_inertia = (2 * np.pi * params.joint_limit_frequency_hz) ** 2
+        self._joint = np.stack([self.damping, model.q_min + params.joint_limit_margin_rad,
+                                model.q_max - params.joint_limit_margin_rad, model.dq_max, model.tau_max])
+        self._constants = np.array([params.control_period_s, params.tank_threshold_j, limit_stiffness_per_inertia,
+                                    params.max_energy_j, params.max_power_w, params.tank_max_energy_j])
+        self._no_posture_torque = np.zeros(7)
         self.state: SaipState | None = None
         self.tank_energy = np.full(7, params.tank_initial_energy_j)
         self.energy_delivered = np.zeros(7)   # cumulative tank outflow to the joints, J
@@ -219,40 +271,29 @@ class SaipController:
         if self._q_prev is None:
             raise RuntimeError("SaipController.step before reset(q): call reset with the first measurement")
         p = self.params
-        dt = p.control_period_s
         q = np.asarray(q, float)
-        if not (np.isfinite(q).all() and np.isfinite(base_T_desired).all()):
+        base_T_desired = np.asarray(base_T_desired, float)
+        dq, finite = _measured_velocity(q, self._q_prev, base_T_desired, p.control_period_s)
+        if not finite:
             raise ValueError("SaipController.step: the measured q or the desired pose contains NaN or inf; "
                              "check the measurement and the reference trajectory")
-        dq_step = q - self._q_prev
-        dq = dq_step / dt
-        # Tank bookkeeping for the torque held during the last period.
-        exchanged = self._tau_tank * dq_step
-        self.energy_delivered += np.maximum(exchanged, 0.0)
-        self.energy_received += np.maximum(-exchanged, 0.0)
-        self.tank_energy = np.minimum(self.tank_energy - exchanged, p.tank_max_energy_j)
-        self._q_prev = q.copy()
-
         dyn = self.model.dynamics(q, dq)
-        Rd = base_T_desired[:3, :3].T
-        c = dyn.base_T_probe
-        V, W = self.spring.potential_and_wrench(Rd @ c[:3, :3], Rd @ (c[:3, 3] - base_T_desired[:3, 3]))
-        T = dyn.kinetic_energy
-        tau_ns = np.zeros(7)
+        tau_ns, V_ns = self._no_posture_torque, 0.0
         if q_posture is not None and p.nullspace_stiffness_nm_per_rad > 0.0:
             J = dyn.jacobian
             e = np.asarray(q_posture, float) - q
             e_n = e - np.linalg.pinv(J) @ (J @ e)
             tau_ns = p.nullspace_stiffness_nm_per_rad * e_n
-            V += 0.5 * p.nullspace_stiffness_nm_per_rad * float(e_n @ e_n)
-        tau, self._tau_tank, lam, beta, motion_power = _saip_law(
-            dyn.jacobian, W, V, T, dq, dyn.coriolis, dyn.gravity, dyn.M, q, self.damping,
-            self._limit_lo, self._limit_hi, self._limit_stiffness_per_inertia, self.tank_energy,
-            p.tank_threshold_j, self.model.dq_max, dt, self.model.tau_max, p.energy_limit, p.max_energy_j,
-            p.power_limit, p.max_power_w, p.tanks, p.compensate_gravity, tau_ns)
+            V_ns = 0.5 * p.nullspace_stiffness_nm_per_rad * float(e_n @ e_n)
+        T = dyn.kinetic_energy
+        tau, self._tau_tank, lam, beta, motion_power, controller_power, V, W = _saip_step(
+            q, dq, self._q_prev, self._tau_tank, self.tank_energy, self.energy_delivered, self.energy_received,
+            base_T_desired, dyn.base_T_probe, *self.spring.co_stiffnesses, V_ns, tau_ns, dyn.jacobian,
+            dyn.coriolis, dyn.gravity, dyn.M, T, self._joint, self._constants, p.energy_limit, p.power_limit,
+            p.tanks, p.compensate_gravity)
         self.state = SaipState(
             time_s=time_s, kinetic_energy_j=T, spring_energy_j=lam * V, total_energy_j=T + lam * V,
-            motion_power_w=motion_power, controller_power_w=motion_power + float(dyn.gravity @ dq),
-            energy_scale=lam, damping_scale=beta, tank_energy_j=self.tank_energy.copy(), torque_nm=tau,
-            velocity=dq, base_T_probe=dyn.base_T_probe, spring_wrench=lam * W)
+            motion_power_w=motion_power, controller_power_w=controller_power, energy_scale=lam,
+            damping_scale=beta, tank_energy_j=self.tank_energy.copy(), torque_nm=tau, velocity=dq,
+            base_T_probe=dyn.base_T_probe, spring_wrench=lam * W)
         return tau

@@ -28,29 +28,55 @@ import numpy as np
 
 
 @numba.njit(cache=True)
-def _hat(p):
-    return np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
+def _mm(A, B):
+    """A @ B for 3x3 matrices (explicit loops: no BLAS call for the tiny products)."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
 
 
 @numba.njit(cache=True)
-def _axial(A):
-    """as(A): the vector w with hat(w) = (A - A^T) / 2."""
-    return 0.5 * np.array([A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1]])
+def _trace_of_product(A, B):
+    """tr(A @ B) for 3x3 matrices."""
+    t = 0.0
+    for i in range(3):
+        t += A[i, 0] * B[0, i] + A[i, 1] * B[1, i] + A[i, 2] * B[2, i]
+    return t
 
 
 @numba.njit(cache=True)
-def _spring_terms(R, p, Go, Gt, Gc):
-    """Potential (J) and wrench (f, m) in frame c of the spring at d_T_c = (R, p); see the module docstring."""
-    P = _hat(p)
+def _axial(A, scale, out):
+    """Adds scale * as(A) to out (3,): as(A) is the vector w with hat(w) = (A - A^T) / 2."""
+    out[0] += scale * 0.5 * (A[2, 1] - A[1, 2])
+    out[1] += scale * 0.5 * (A[0, 2] - A[2, 0])
+    out[2] += scale * 0.5 * (A[1, 0] - A[0, 1])
+
+
+@numba.njit(cache=True)
+def spring_terms(R, p, Go, Gt, Gc):
+    """Potential (J) and wrench (f, m) (6,) in frame c of the spring with co-stiffnesses Go, Gt, Gc at
+    d_T_c = (R (3, 3), p (3,)); see the module docstring. Callable from other jitted code."""
+    P = np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
     RT = R.T.copy()
-    PR = P @ R
-    V = (-0.25 * np.trace(P @ Gt @ P) - 0.25 * np.trace(PR @ Gt @ RT @ P)
-         + np.trace(Go) - np.trace(Go @ R) + np.trace(Gc @ RT @ P))
-    m = -2.0 * _axial(Go @ R) - _axial(Gt @ RT @ P @ PR) - 2.0 * _axial(Gc @ PR)
-    f = -RT @ _axial(Gt @ P) - _axial(Gt @ RT @ PR) - 2.0 * _axial(Gc @ R)
-    out = np.empty(6)
-    out[:3] = f
-    out[3:] = m
+    PR = _mm(P, R)
+    RTP = _mm(RT, P)
+    GoR = _mm(Go, R)
+    V = (-0.25 * _trace_of_product(_mm(P, Gt), P) - 0.25 * _trace_of_product(_mm(PR, Gt), RTP)
+         + Go[0, 0] + Go[1, 1] + Go[2, 2] - (GoR[0, 0] + GoR[1, 1] + GoR[2, 2]) + _trace_of_product(Gc, RTP))
+    out = np.zeros(6)
+    m = out[3:]
+    _axial(GoR, -2.0, m)
+    _axial(_mm(Gt, _mm(RTP, PR)), -1.0, m)
+    _axial(_mm(Gc, PR), -2.0, m)
+    a = np.zeros(3)
+    _axial(_mm(Gt, P), 1.0, a)
+    f = out[:3]
+    for i in range(3):
+        f[i] = -(RT[i, 0] * a[0] + RT[i, 1] * a[1] + RT[i, 2] * a[2])
+    _axial(_mm(Gt, _mm(RTP, R)), -1.0, f)
+    _axial(_mm(Gc, R), -2.0, f)
     return V, out
 
 
@@ -62,7 +88,7 @@ def co_stiffness(K: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class SpatialSpring:
     """A spatial spring with stiffness matrices ``rotational`` (N m/rad), ``translational`` (N/m) and
-    ``coupling`` (N), each (3, 3) symmetric and in the desired frame."""
+    ``coupling`` (N), each (3, 3) symmetric and in the desired frame; ``co_stiffnesses`` their (Go, Gt, Gc)."""
 
     rotational: np.ndarray
     translational: np.ndarray
@@ -74,9 +100,8 @@ class SpatialSpring:
             if K.shape != (3, 3) or not np.allclose(K, K.T):
                 raise ValueError(f"spatial spring {name} stiffness must be a symmetric 3x3 matrix, got {K!r}")
             object.__setattr__(self, name, K)
-        object.__setattr__(self, "_Go", co_stiffness(self.rotational))
-        object.__setattr__(self, "_Gt", co_stiffness(self.translational))
-        object.__setattr__(self, "_Gc", co_stiffness(self.coupling))
+        object.__setattr__(self, "co_stiffnesses", (co_stiffness(self.rotational), co_stiffness(self.translational),
+                                                    co_stiffness(self.coupling)))
 
     @classmethod
     def diagonal(cls, rotational: tuple, translational: tuple, coupling: tuple = (0.0, 0.0, 0.0)):
@@ -85,8 +110,8 @@ class SpatialSpring:
 
     def potential_and_wrench(self, R: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:
         """Energy (J) and wrench (f, m) on frame c in c coordinates (N, N m) for d_T_c = (R (3, 3), p (3,))."""
-        return _spring_terms(np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(p, dtype=float),
-                             self._Go, self._Gt, self._Gc)
+        return spring_terms(np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(p, dtype=float),
+                            *self.co_stiffnesses)
 
     def potential(self, d_T_c: np.ndarray) -> float:
         """Energy stored in the spring (J) at relative pose d_T_c (4, 4); zero at d_T_c = I."""
