@@ -97,15 +97,14 @@ def open_scan_file(path: str | Path, base_T_phantom: np.ndarray, attrs: dict, ov
 
 def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStream | None = None) -> ScanResult:
     """Run ``loop``, appending every frame (flushed) and the control log to ``writer`` (and logging to
-    ``rec``); closes the writer, marking the scan complete. Control rows are written in blocks, one per
-    frame."""
+    ``rec``); closes the writer, marking the scan complete. Control rows go to the writer in blocks, one
+    per frame."""
     pending: list[dict] = []
     last_logged = [-np.inf]
 
     def write_pending() -> None:
         if pending:
-            writer.append_control_rows({k: np.stack([np.asarray(r[k], float) for r in pending])
-                                        for k in CONTROL_FIELDS})
+            writer.append_control_rows({k: np.array([r[k] for r in pending], float) for k in CONTROL_FIELDS})
             pending.clear()
 
     def on_control(row: dict) -> None:

@@ -14,13 +14,13 @@ Layout::
                            (a killed writer can leave up to a chunk of unwritten rows beyond these)
 
 :class:`ScanWriter` appends frame by frame in SWMR mode and flushes after each frame, so a crash leaves
-every frame written so far readable; :func:`read_scan` reads only the rows counted as written.
+every frame written so far readable (and the control log up to about a second before the last frame);
+:func:`read_scan` reads only the rows counted as written.
 """
 
 from __future__ import annotations
 
 import json
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,10 +32,13 @@ from pipeline import se3, store
 
 KIND, VERSION = "scan", 1
 REQUIRED_FRAME_FIELDS = ("image", "base_T_probe", "time")
-# Compressed frame fields: the images, with gzip level 1 (0.27 ms per 145 x 100 frame, 11 kB; gzip's
-# default level 4 is no smaller). The float32 confidence maps stay raw: shuffle + gzip would save 40 %
-# (58 -> 36 kB per frame) for 0.9 ms per frame, more than the rest of the writing together.
-GZIP_LEVEL = {"image": 1}
+# Chunks hold up to this many bytes (at most 256 rows, at least one). Images and confidence maps are stored
+# raw: gzip level 1 made a 145 x 100 image 7.9 kB instead of 14.5 kB for 0.15 ms per frame, a sixth of the
+# writing, and the raw float32 confidence maps (58 kB per frame) are most of the file anyway.
+CHUNK_BYTES = 1 << 16
+# Control rows are written in blocks of at least this many (1 s at the 200 Hz control rate), when a
+# frame is appended; a killed writer loses at most these rows after the frames it wrote.
+CONTROL_BLOCK_ROWS = 200
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,36 +69,59 @@ class Scan:
 
 class _Rows:
     """One dataset appended row by row. The rows of the current chunk are kept in memory, and the chunk is
-    written whole (H5Dwrite_chunk; deflated here for a gzip dataset) after every append: 3 us per dataset,
-    against 10 us through a hyperslab selection and 70 us through h5py's slicing, and a frame appends to
-    some 40 datasets. The extent grows a chunk at a time; :meth:`trim` cuts it to the rows appended. A
-    killed writer leaves up to a chunk of zero rows beyond ``n_frames`` / ``n_control``, never read back.
+    written whole (H5Dwrite_chunk: 3 us per dataset, against 10 us through a hyperslab selection and 70 us
+    through h5py's slicing) when it fills and on :meth:`write`. The extent grows a chunk at a time;
+    :meth:`trim` cuts it to the rows appended. A killed writer leaves up to a chunk of zero rows beyond
+    ``n_frames`` / ``n_control``, never read back.
     """
 
-    def __init__(self, dataset: h5py.Dataset, gzip_level: int | None = None):
+    def __init__(self, dataset: h5py.Dataset):
         self.dataset = dataset
         self.row_shape = dataset.shape[1:]
         self.rows = 0
+        self._unwritten = 0
         self._extent = 0
         self._chunk = np.zeros(dataset.chunks, dataset.dtype)
-        self._gzip_level = gzip_level
         self._origin = (0,) * len(self.row_shape)
+
+    def append_row(self, value) -> None:
+        """Append one row ``value`` (shaped ``row_shape``, or reshapable to it), cast to the dataset's dtype."""
+        if np.shape(value) != self.row_shape:
+            value = np.reshape(value, self.row_shape)
+        self._chunk[self._next_row()] = value
+        self._added(1)
 
     def append(self, values: np.ndarray) -> None:
         """Append rows ``values`` (k, *row_shape), cast to the dataset's dtype."""
         size, k, done = len(self._chunk), len(values), 0
         while done < k:
-            at = self.rows % size
-            if at == 0:
-                self._chunk[:] = 0
-                self._extent = self.rows + size
-                self.dataset.id.set_extent((self._extent, *self.row_shape))
+            at = self._next_row()
             n = min(size - at, k - done)
             self._chunk[at:at + n] = values[done:done + n]
-            data = self._chunk if self._gzip_level is None else zlib.compress(self._chunk, self._gzip_level)
-            self.dataset.id.write_direct_chunk((self.rows - at, *self._origin), data)
-            self.rows += n
+            self._added(n)
             done += n
+
+    def write(self) -> None:
+        """Write the current chunk if it holds rows not written yet."""
+        if self._unwritten:
+            last = self.rows - 1
+            self.dataset.id.write_direct_chunk((last - last % len(self._chunk), *self._origin), self._chunk)
+            self._unwritten = 0
+
+    def _next_row(self) -> int:
+        """Index in the chunk of the next row; a new chunk starts zeroed, with the extent grown to hold it."""
+        at = self.rows % len(self._chunk)
+        if at == 0:
+            self._chunk[:] = 0
+            self._extent = self.rows + len(self._chunk)
+            self.dataset.id.set_extent((self._extent, *self.row_shape))
+        return at
+
+    def _added(self, n: int) -> None:
+        self.rows += n
+        self._unwritten += n
+        if self.rows % len(self._chunk) == 0:
+            self.write()
 
     def trim(self) -> None:
         """Cut the extent to the rows appended."""
@@ -118,9 +144,8 @@ class ScanWriter:
     attrs : metadata stored as root attributes (strings, numbers) or JSON (dicts/lists).
     ground_truth : static simulation truth, name -> array (e.g. ``base_T_phantom``).
 
-    Images are stored one frame per compressed chunk, so each frame is compressed once (a chunk of
-    several frames was recompressed, and rewritten elsewhere in the file, at every flush: 4x the time
-    and 3x the file size).
+    Every frame is written and flushed before :meth:`append_frame` returns; control rows are written
+    with a frame once :data:`CONTROL_BLOCK_ROWS` have come since the last block, and on :meth:`close`.
     """
 
     def __init__(self, path: str | Path, image_shape: tuple[int, int], probe_T_image: np.ndarray,
@@ -154,16 +179,15 @@ class ScanWriter:
             g = f.require_group(group)
             for name, (shape, dtype) in fields.items():
                 shape = tuple(shape)
-                level = GZIP_LEVEL.get(name) if group == "frames" else None
                 row_bytes = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
-                chunk_rows = 1 if level is not None else max(1, min(256, (1 << 18) // row_bytes))
+                chunk_rows = max(1, min(256, CHUNK_BYTES // row_bytes))
                 where = f if name.startswith("ground_truth/") else g
                 dataset = where.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype,
-                                               chunks=(chunk_rows, *shape), compression=None if level is None
-                                               else "gzip", compression_opts=level)
-                self._datasets[group, name] = _Rows(dataset, level)
+                                               chunks=(chunk_rows, *shape))
+                self._datasets[group, name] = _Rows(dataset)
         self._n_frames = 0
         self._n_control = 0
+        self._n_control_written = 0
         f.swmr_mode = True
         self._count_attrs = {name: h5a.open(f.id, name.encode()) for name in ("n_frames", "n_control")}
 
@@ -172,9 +196,12 @@ class ScanWriter:
         self._check("frames", self._frame_names, values, self._n_frames)
         for name in self._frame_names:
             rows = self._datasets["frames", name]
-            rows.append(np.reshape(values[name], (1, *rows.row_shape)))
+            rows.append_row(values[name])
+            rows.write()
         self._n_frames += 1
         self._set_count("n_frames", self._n_frames)
+        if self._n_control - self._n_control_written >= CONTROL_BLOCK_ROWS:
+            self._write_control()
         self._f.flush()
 
     def append_control(self, values: dict[str, np.ndarray]) -> None:
@@ -184,7 +211,7 @@ class ScanWriter:
 
     def append_control_rows(self, rows: dict[str, np.ndarray]) -> None:
         """Append a block of control-rate rows at once, each field (k, ...) (one write per field, so a
-        200 Hz log costs little); flushed with the next frame."""
+        200 Hz log costs little); written in blocks (see :data:`CONTROL_BLOCK_ROWS`)."""
         missing = set(self._control_names) ^ set(rows)
         if missing:
             raise ValueError(f"{self.path}: control block: fields {sorted(missing)} missing or undeclared")
@@ -195,7 +222,13 @@ class ScanWriter:
             column = self._datasets["control", name]
             column.append(np.reshape(rows[name], (k, *column.row_shape)))
         self._n_control += k
+
+    def _write_control(self) -> None:
+        """Write the control rows appended so far and count them in @n_control."""
+        for name in self._control_names:
+            self._datasets["control", name].write()
         self._set_count("n_control", self._n_control)
+        self._n_control_written = self._n_control
 
     def _check(self, group: str, names: tuple, values: dict, row: int) -> None:
         if len(values) != len(names) or not all(name in values for name in names):
@@ -215,6 +248,7 @@ class ScanWriter:
     def close(self, complete: bool = True) -> None:
         """Close the file; ``complete`` marks the scan finished (a crash leaves it False)."""
         if self._f.id.valid:
+            self._write_control()
             for rows in self._datasets.values():
                 rows.trim()
             for attr in self._count_attrs.values():
