@@ -9,17 +9,23 @@ node of the dissection tree its front (the node's own unknowns, then the ring of
 its rectangle, which belong to ancestor separators), where each matrix entry lands in which front, and
 every piece of the extend-adds (a run of consecutive rows of one column of a child's update matrix and
 where it lands in its parent's front). A numeric factorisation then only fills fronts and calls
-LAPACK/BLAS on them (``dpotrf``, ``dtrsm``, ``dsyrk`` from SciPy's Cython bindings, called from numba;
-even on fronts of 20-40 unknowns they beat plain numba loops 2-5x).
+LAPACK/BLAS on them (``dpotrf``, ``dtrsm``, then ``dgemm`` or ``dsyrk`` for the update matrix, from
+SciPy's Cython bindings, called from numba; even on fronts of 20-40 unknowns they beat plain numba
+loops 2-5x).
 
 The right-hand side rides along as one extra row at the bottom of every front (the Cholesky factor of
 [[A, b], [b^T, *]] ends in the row (L^-1 b)^T): the forward substitution is done by the same BLAS calls
 and extend-adds as the factorisation, and only the backward substitution runs separately, over the
 stored factor columns.
 
-Cost on the confidence maps' 143 x 100 grid: about 31 Mflop per factorisation, 60 % of it in the 60
-largest fronts (which BLAS runs at ~20 Gflop/s on one core); the rest goes to some 1600 small fronts,
-whose time is mostly per-call overhead, and to the extend-adds (~80 000 pieces of ~9 values).
+Cost on the confidence maps' 143 x 100 grid (1695 fronts, 32 Mflop per factorisation with the rhs
+row; thread CPU on one AVX-512 core, OpenBLAS 0.3.30): ~4.0 ms to factor, 0.5 ms backward. The 60
+largest fronts (20 Mflop) take ~0.9 ms (BLAS at ~22 Gflop/s; dtrsm is the slowest of the three); the
+other ~1600 fronts (12 Mflop) ~1.4 ms, mostly the fixed 0.2-0.4 us cost of each BLAS call; the
+extend-adds ~0.85 ms (~96 000 pieces of 8 values on average, a quarter of them single values); the
+assembly ~0.2 ms. Measured and not kept: merging small fronts into their parents (fewer calls, more
+flops: no faster up to 2.5x fewer fronts), dtrtri + dtrmm or an explicit inverse + dgemm instead of
+dtrsm (5-8 % slower), leaves factored in numba side by side across 64 leaves (slower than BLAS).
 """
 
 from __future__ import annotations

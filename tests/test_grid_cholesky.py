@@ -9,7 +9,7 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from acquisition.grid_cholesky import DIRECTIONS, GridCholesky, NotPositiveDefiniteError
+from acquisition.grid_cholesky import DIRECTIONS, GEMM_MAX_UPDATE, GridCholesky, NotPositiveDefiniteError
 
 
 def sparse_matrix(diagonal: np.ndarray, conductances: np.ndarray) -> sp.csc_matrix:
@@ -37,7 +37,7 @@ def laplacian_system(shape, rng, grounding=1e-3):
 
 
 @pytest.mark.parametrize("shape", [(1, 1), (1, 2), (2, 1), (2, 2), (1, 70), (45, 1), (3, 12), (7, 9), (11, 5),
-                                   (20, 31), (64, 17)])
+                                   (20, 31), (64, 17), (97, 80)])
 def test_solves_like_scipy(shape):
     rng = np.random.default_rng(sum(shape))
     diagonal, conductances = laplacian_system(shape, rng)
@@ -57,6 +57,13 @@ def test_refactoring_the_same_layout_gives_each_matrix_its_own_solution():
         diagonal, conductances = laplacian_system(shape, rng)
         expected = sla.spsolve(sparse_matrix(diagonal, conductances), rhs.ravel()).reshape(shape)
         assert np.abs(cholesky.solve(diagonal, conductances, rhs) - expected).max() <= 1e-9 * np.abs(expected).max()
+
+
+def test_large_grids_use_both_update_kernels():
+    """(97, 80) above has update matrices both up to GEMM_MAX_UPDATE (dgemm) and beyond it (dsyrk)."""
+    cholesky = GridCholesky((97, 80))
+    updates = cholesky._sizes - cholesky._own_sizes
+    assert updates.min() <= GEMM_MAX_UPDATE < updates.max()
 
 
 def test_an_indefinite_matrix_is_refused():
