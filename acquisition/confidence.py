@@ -132,6 +132,8 @@ def _conductances(scaled, alpha, beta, gamma, conductances, degree, source):
     _degrees(conductances, degree, source)
 
 
+# The kernels below loop over row slices from index 0, so numba drops its negative-index wrap-around
+# and vectorises them (edges between rows r - 1 and r are the rows' slices side by side).
 @numba.njit(**_NJIT)
 def _edge_exponents(scaled, alpha, beta, gamma, exponents):
     """-beta times each edge's normalised weight (see the module docstring), -inf off the image."""
@@ -140,29 +142,21 @@ def _edge_exponents(scaled, alpha, beta, gamma, exponents):
     weighted = np.empty((h, w))
     for r in range(h):
         attenuation = 1.0 - np.exp(-alpha * (r / (h - 1)))
+        row, out = scaled[r], weighted[r]
         for c in range(w):
-            weighted[r, c] = scaled[r, c] * attenuation
+            out[c] = row[c] * attenuation
     # |intensity differences| first, with the maxima of the vertical and of the other edges
     max_vertical = 0.0
     max_other = 0.0
     for r in range(h):
-        for c in range(w):
-            if r > 0:
-                v = abs(weighted[r, c] - weighted[r - 1, c])
-                exponents[0, r, c] = v
-                max_vertical = max(max_vertical, v)
-            if c > 0:
-                v = abs(weighted[r, c] - weighted[r, c - 1])
-                exponents[1, r, c] = v
-                max_other = max(max_other, v)
-                if r > 0:
-                    v = abs(weighted[r, c] - weighted[r - 1, c - 1])
-                    exponents[2, r, c] = v
-                    max_other = max(max_other, v)
-                if r < h - 1:
-                    v = abs(weighted[r, c] - weighted[r + 1, c - 1])
-                    exponents[3, r, c] = v
-                    max_other = max(max_other, v)
+        here = weighted[r]
+        if r > 0:
+            max_vertical = max(max_vertical, _differences(here, weighted[r - 1], exponents[0, r]))
+        max_other = max(max_other, _differences(here[1:], here[:-1], exponents[1, r, 1:]))
+        if r > 0:
+            max_other = max(max_other, _differences(here[1:], weighted[r - 1, :-1], exponents[2, r, 1:]))
+        if r < h - 1:
+            max_other = max(max_other, _differences(here[1:], weighted[r + 1, :-1], exponents[3, r, 1:]))
     # The reference's two min-max normalisations (the minimum is 0: its diagonal entries count), the
     # horizontal penalty gamma on the non-vertical edges, times -beta.
     s1 = 1.0 / (max(max_vertical, max_other) + EPS)
@@ -170,15 +164,29 @@ def _edge_exponents(scaled, alpha, beta, gamma, exponents):
     slope = -beta * s1 / (m2 + EPS)
     penalty = -beta * gamma / (m2 + EPS)
     for r in range(h):
-        for c in range(w):
-            if r > 0:
-                exponents[0, r, c] *= slope
-            if c > 0:
-                exponents[1, r, c] = exponents[1, r, c] * slope + penalty
-                if r > 0:
-                    exponents[2, r, c] = exponents[2, r, c] * slope + penalty
-                if r < h - 1:
-                    exponents[3, r, c] = exponents[3, r, c] * slope + penalty
+        if r > 0:
+            _scale(exponents[0, r], slope, 0.0)
+            _scale(exponents[2, r, 1:], slope, penalty)
+        _scale(exponents[1, r, 1:], slope, penalty)
+        if r < h - 1:
+            _scale(exponents[3, r, 1:], slope, penalty)
+
+
+@numba.njit(**_NJIT)
+def _differences(a, b, out):
+    """out = |a - b| elementwise; returns its maximum (0 if empty)."""
+    largest = 0.0
+    for c in range(len(out)):
+        v = abs(a[c] - b[c])
+        out[c] = v
+        largest = max(largest, v)
+    return largest
+
+
+@numba.njit(**_NJIT)
+def _scale(values, slope, offset):
+    for c in range(len(values)):
+        values[c] = values[c] * slope + offset
 
 
 @numba.njit(**_NJIT)
@@ -188,28 +196,24 @@ def _degrees(conductances, degree, source):
     _, h, w = conductances.shape
     degree[:] = 0.0
     for r in range(h):
-        for c in range(w):
-            if r > 0:
-                g = conductances[0, r, c] + CONDUCTANCE_FLOOR
-                conductances[0, r, c] = g
-                degree[r, c] += g
-                degree[r - 1, c] += g
-            if c > 0:
-                g = conductances[1, r, c] + CONDUCTANCE_FLOOR
-                conductances[1, r, c] = g
-                degree[r, c] += g
-                degree[r, c - 1] += g
-                if r > 0:
-                    g = conductances[2, r, c] + CONDUCTANCE_FLOOR
-                    conductances[2, r, c] = g
-                    degree[r, c] += g
-                    degree[r - 1, c - 1] += g
-                if r < h - 1:
-                    g = conductances[3, r, c] + CONDUCTANCE_FLOOR
-                    conductances[3, r, c] = g
-                    degree[r, c] += g
-                    degree[r + 1, c - 1] += g
+        here = degree[r]
+        if r > 0:
+            _add_edges(conductances[0, r], here, degree[r - 1])
+            _add_edges(conductances[2, r, 1:], here[1:], degree[r - 1, :-1])
+        _add_edges(conductances[1, r, 1:], here[1:], here[:-1])
+        if r < h - 1:
+            _add_edges(conductances[3, r, 1:], here[1:], degree[r + 1, :-1])
     for c in range(w):
         source[0, c] = conductances[0, 1, c] + conductances[2, 1, c]
         if c + 1 < w:
             source[0, c] += conductances[3, 0, c + 1]
+
+
+@numba.njit(**_NJIT)
+def _add_edges(conductances, degree_a, degree_b):
+    """conductances += the floor, then added to the degrees of both ends (a and b)."""
+    for c in range(len(conductances)):
+        g = conductances[c] + CONDUCTANCE_FLOOR
+        conductances[c] = g
+        degree_a[c] += g
+        degree_b[c] += g
