@@ -120,7 +120,7 @@ def test_scene_holds_what_a_newcomer_needs(entities):
               "plots/saip/beta": "Scalars:scalars", "plots/tanks/energy": "Scalars:scalars"}
     for path, column in needed.items():
         assert column in entities.get(path, set()), f"{path} lacks {column}: has {sorted(entities.get(path, []))}"
-    for path in ("plots/confidence/c_mean", "plots/contact/force_n", "plots/tanks/energy"):
+    for path in ("plots/confidence/c_mean", "plots/contact/force_n", "plots/tanks/energy", "plots/bed/clearance_mm"):
         assert "SeriesLines:names" in entities[path], f"{path} has no series name (with units) for the legend"
 
 

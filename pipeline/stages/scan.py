@@ -52,7 +52,7 @@ _SERIES_NAMES = {"plots/confidence/c_mean": "mean confidence", "plots/servo/z_mm
                  "plots/energy/total_energy_j": "E_tot = T + V (J)", "plots/energy/kinetic_energy_j": "T kinetic (J)",
                  "plots/energy/spring_energy_j": "V spring (J)", "plots/power/motion_power_w": "P_m motion (W)",
                  "plots/power/controller_power_w": "P_c controller (W)", "plots/saip/lambda": "lambda (energy)",
-                 "plots/saip/beta": "beta (power)"}
+                 "plots/saip/beta": "beta (power)", "plots/bed/clearance_mm": "closest link to the bed (mm)"}
 
 
 def prepare(config: RunConfig, plan: Plan, tissue, base_T_phantom: np.ndarray, seed: int) -> ClosedLoopScan:
