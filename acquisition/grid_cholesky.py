@@ -19,13 +19,14 @@ and extend-adds as the factorisation, and only the backward substitution runs se
 stored factor columns.
 
 Cost on the confidence maps' 143 x 100 grid (1695 fronts, 32 Mflop per factorisation with the rhs
-row; thread CPU on one AVX-512 core, OpenBLAS 0.3.30): ~4.0 ms to factor, 0.5 ms backward. The 60
-largest fronts (20 Mflop) take ~0.9 ms (BLAS at ~22 Gflop/s; dtrsm is the slowest of the three); the
-other ~1600 fronts (12 Mflop) ~1.4 ms, mostly the fixed 0.2-0.4 us cost of each BLAS call; the
-extend-adds ~0.85 ms (~96 000 pieces of 8 values on average, a quarter of them single values); the
-assembly ~0.2 ms. Measured and not kept: merging small fronts into their parents (fewer calls, more
-flops: no faster up to 2.5x fewer fronts), dtrtri + dtrmm or an explicit inverse + dgemm instead of
-dtrsm (5-8 % slower), leaves factored in numba side by side across 64 leaves (slower than BLAS).
+row; thread CPU on one AVX-512 core, OpenBLAS 0.3.30): ~4.0 ms to factor, 0.37 ms backward. The BLAS
+calls take ~3.3 ms of the factorisation: the 60 largest fronts (20 Mflop) ~1 ms at ~20 Gflop/s (dtrsm
+the slowest of the three), the other ~1600 fronts (12 Mflop) the rest, mostly the fixed 0.2-0.4 us
+cost of each call. Zeroing, assembly and extend-adds (~96 000 pieces of 8 values on average) take
+~0.7 ms. Measured and not kept: merging small fronts into their parents (fewer calls, more flops: no
+faster up to 2.5x fewer fronts), dissections chosen by a flop/front-count cost model (up to 8 % fewer
+flops, no faster), dtrtri + dtrmm or an explicit inverse + dgemm instead of dtrsm (5-8 % slower),
+numba kernels for the small fronts, also side by side across 64 leaves (slower than BLAS).
 """
 
 from __future__ import annotations
