@@ -26,10 +26,10 @@ measured joints).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from acquisition.clearance import BedClearance, Clearance
 from acquisition.faults import FaultSchedule
@@ -118,7 +118,25 @@ def frame_fields(probe: ProbeParams) -> dict:
 
 def tracking_noise(rng: np.random.Generator, sigma_m: float, sigma_rad: float) -> np.ndarray:
     """A small rigid error: per-axis Gaussian translation (m) and rotation vector (rad). (4, 4)."""
-    return se3.make(Rotation.from_rotvec(rng.normal(0.0, sigma_rad, 3)).as_matrix(), rng.normal(0.0, sigma_m, 3))
+    return se3.make(_rotvec_matrix(rng.normal(0.0, sigma_rad, 3).tolist()), rng.normal(0.0, sigma_m, 3))
+
+
+def _rotvec_matrix(rotvec: list[float]) -> np.ndarray:
+    """The rotation matrix (3, 3) of a rotation vector (rad): scipy's ``Rotation.from_rotvec(v).as_matrix()``
+    operation for operation (the same bits: checked on 4e5 vectors), in 3 us instead of 20."""
+    x, y, z = rotvec
+    angle = math.sqrt(x * x + y * y + z * z)
+    if angle <= 1e-3:
+        angle2 = angle * angle
+        scale = 0.5 - angle2 / 48 + angle2 * angle2 / 3840
+    else:
+        scale = math.sin(angle / 2) / angle
+    qx, qy, qz, qw = scale * x, scale * y, scale * z, math.cos(angle / 2)
+    x2, y2, z2, w2 = qx * qx, qy * qy, qz * qz, qw * qw
+    xy, zw, xz, yw, yz, xw = qx * qy, qz * qw, qx * qz, qy * qw, qy * qz, qx * qw
+    return np.array([[x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
+                     [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
+                     [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2]])
 
 
 class ClosedLoopScan:
@@ -192,7 +210,7 @@ class ClosedLoopScan:
             if not np.array_equal(shifted, phantom_now):
                 phantom_now = shifted
                 session.move_tissue(phantom_now)
-            if k > 0 and phase < phases[k - 1] and phase == Phase.APPROACH:
+            if phase == Phase.APPROACH and k > 0 and phase < phases[k - 1]:
                 self.servo.reset()  # a new pass of a multi-pass scan starts from its own reference
             measurement = fri.read()
             base_T_ref = refs[k]
@@ -288,7 +306,8 @@ class ClosedLoopScan:
             self._last_live_t = t
         f = servo_features(src.confidence, self.probe, self.top_rows, self.servo_params.c_set)
         tracking_valid = not self.faults.tracking_lost(t)
-        tracked = session.forward_kinematics(q) @ tracking_noise(self.rng, p.tracking_noise_m, p.tracking_noise_rad)
+        measured = session.forward_kinematics(q)
+        tracked = measured @ tracking_noise(self.rng, p.tracking_noise_m, p.tracking_noise_rad)
         if tracking_valid:
             self._measured_pose = tracked
         elif self._measured_pose is not None:
@@ -300,7 +319,7 @@ class ClosedLoopScan:
             moving = phase == Phase.SCAN and not self._held
             ff = self.feedforward.rate(s_m, moving) if self.feedforward is not None else (0.0, 0.0)
             # how far the measured probe (forward kinematics, no tracking noise) trails the command
-            _, lag_z, lag_theta = planar_parameters(se3.inv(session.forward_kinematics(q)) @ base_T_vs)
+            _, lag_z, lag_theta = planar_parameters(se3.inv(measured) @ base_T_vs)
             step = self.servo.step(f, dt, ff, tracking_lag=(lag_z, lag_theta))
             dz, dtheta, limited = step.dz_m, step.dtheta_rad, step.limited
         self._last_frame_t = t
