@@ -203,7 +203,7 @@ def _extend_add_pieces(children_of, front_index, front_start, sizes, own_sizes, 
     A piece is one run of consecutive rows of one column of a child's update matrix (lower triangle)
     that lands on consecutive rows of one column of the parent's front. The pieces of parent i are
     bounds[2 i]:bounds[2 i + 1] (into the parent's own columns: added before its elimination) and
-    bounds[2 i + 1]:bounds[2 i + 2] (into its update matrix: added after the dsyrk that overwrites it).
+    bounds[2 i + 1]:bounds[2 i + 2] (into its update matrix: added after the dgemm/dsyrk that overwrites it).
     The children's rhs-row diagonal entries are left out (never used).
     """
     n_nodes = len(sizes)
@@ -245,6 +245,7 @@ def _extend_add_pieces(children_of, front_index, front_start, sizes, own_sizes, 
 
 @numba.njit(**_NJIT)
 def _add_pieces(work, source, destination, length, first, last):
+    """Add the extend-add pieces first..last - 1 (see :func:`_extend_add_pieces`) within ``work``."""
     for p in range(first, last):
         src, dst = source[p], destination[p]
         for k in range(length[p]):
@@ -258,8 +259,8 @@ def _factor(work, values, entry_start, entry_dst, entry_src, bounds, source, des
     included (so the forward substitution is done too); -1, or the node whose pivot failed.
 
     A node's front is split in two: its first s columns are assembled in place in the factor storage,
-    its trailing block (the update matrix its parent adds) is written by dsyrk, then the children's
-    contributions to it are added.
+    its trailing block (the update matrix its parent adds) is written by dgemm or dsyrk, then the
+    children's contributions to it are added.
     """
     lower, no, transposed, right = chars[0:].ctypes, chars[1:].ctypes, chars[2:].ctypes, chars[3:].ctypes
     doubles[0], doubles[1], doubles[2] = 1.0, -1.0, 0.0
