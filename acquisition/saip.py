@@ -42,7 +42,7 @@ import numba
 import numpy as np
 
 from acquisition.robot_model import RobotModel
-from acquisition.spatial_spring import SpatialSpring, spring_terms
+from acquisition.spatial_spring import SpatialSpring
 from pipeline.params import param
 
 
@@ -96,18 +96,16 @@ def _measured_velocity(q, q_prev, base_T_desired, dt):
 
 
 @numba.njit(cache=True)
-def _saip_step(q, dq, q_prev, tau_tank, tank, delivered, received, base_T_desired, base_T_probe, Go, Gt, Gc,
-               V_ns, tau_ns, J, coriolis, gravity, M, T, joint, constants, energy_limit, power_limit, tanks,
-               compensate_gravity):
-    """One controller period after the dynamics (steps 1-5 of the module docstring), in one call.
+def _saip_step(q, dq, q_prev, tau_tank, tank, delivered, received, V, W, tau_ns, J, coriolis, gravity, M, T,
+               joint, constants, energy_limit, power_limit, tanks, compensate_gravity):
+    """One controller period after the dynamics and the springs (steps 1-5 of the module docstring).
 
     Books the torque held during the last period ``tau_tank`` against the tanks (``tank``, ``delivered``,
-    ``received`` (7,) updated in place) and sets ``q_prev`` to q; the spatial spring between the probe
-    pose and the desired one (4, 4) with co-stiffnesses Go, Gt, Gc plus the null-space spring (energy V_ns,
-    torque tau_ns (7,)); then :func:`_saip_law`. ``joint`` (5, 7) holds damping, the limit springs' lower
-    and upper start, dq_max and tau_max; ``constants`` the period, epsilon, the limit stiffness per inertia,
-    Emax, Pmax and the tank cap. Returns tau, its tank-routed part, lambda, beta, P_m, P_c, V and the
-    unscaled spring wrench (6,) in the probe frame."""
+    ``received`` (7,) updated in place) and sets ``q_prev`` to q; then :func:`_saip_law` for the springs'
+    energy V, the spatial spring's wrench W (6,) in the probe frame and the null-space torque tau_ns (7,).
+    ``joint`` (5, 7) holds damping, the limit springs' lower and upper start, dq_max and tau_max;
+    ``constants`` the period, epsilon, the limit stiffness per inertia, Emax, Pmax and the tank cap.
+    Returns tau, its tank-routed part, lambda, beta, P_m and P_c."""
     dt, eps, limit_k, max_energy, max_power, tank_max = (constants[0], constants[1], constants[2], constants[3],
                                                           constants[4], constants[5])
     for j in range(q.shape[0]):
@@ -116,25 +114,13 @@ def _saip_step(q, dq, q_prev, tau_tank, tank, delivered, received, base_T_desire
         received[j] += max(-exchanged, 0.0)
         tank[j] = min(tank[j] - exchanged, tank_max)
         q_prev[j] = q[j]
-    # the probe frame seen from the desired frame: R = Rd^T Rc, p = Rd^T (pc - pd)
-    R = np.empty((3, 3))
-    p = np.empty(3)
-    for a in range(3):
-        p[a] = 0.0
-        for c in range(3):
-            p[a] += base_T_desired[c, a] * (base_T_probe[c, 3] - base_T_desired[c, 3])
-        for b in range(3):
-            R[a, b] = (base_T_desired[0, a] * base_T_probe[0, b] + base_T_desired[1, a] * base_T_probe[1, b]
-                       + base_T_desired[2, a] * base_T_probe[2, b])
-    V, W = spring_terms(R, p, Go, Gt, Gc)
-    V += V_ns
     tau, tau_tank_new, lam, beta, motion_power = _saip_law(
         J, W, V, T, dq, coriolis, gravity, M, q, joint[0], joint[1], joint[2], limit_k, tank, eps, joint[3], dt,
         joint[4], energy_limit, max_energy, power_limit, max_power, tanks, compensate_gravity, tau_ns)
     gravity_power = 0.0
     for j in range(q.shape[0]):
         gravity_power += gravity[j] * dq[j]
-    return tau, tau_tank_new, lam, beta, motion_power, motion_power + gravity_power, V, W
+    return tau, tau_tank_new, lam, beta, motion_power, motion_power + gravity_power
 
 
 @dataclass(frozen=True)
@@ -278,19 +264,19 @@ class SaipController:
             raise ValueError("SaipController.step: the measured q or the desired pose contains NaN or inf; "
                              "check the measurement and the reference trajectory")
         dyn = self.model.dynamics(q, dq)
-        tau_ns, V_ns = self._no_posture_torque, 0.0
+        V, W = self.spring.between(base_T_desired, dyn.base_T_probe)
+        tau_ns = self._no_posture_torque
         if q_posture is not None and p.nullspace_stiffness_nm_per_rad > 0.0:
             J = dyn.jacobian
             e = np.asarray(q_posture, float) - q
             e_n = e - np.linalg.pinv(J) @ (J @ e)
             tau_ns = p.nullspace_stiffness_nm_per_rad * e_n
-            V_ns = 0.5 * p.nullspace_stiffness_nm_per_rad * float(e_n @ e_n)
+            V += 0.5 * p.nullspace_stiffness_nm_per_rad * float(e_n @ e_n)
         T = dyn.kinetic_energy
-        tau, self._tau_tank, lam, beta, motion_power, controller_power, V, W = _saip_step(
+        tau, self._tau_tank, lam, beta, motion_power, controller_power = _saip_step(
             q, dq, self._q_prev, self._tau_tank, self.tank_energy, self.energy_delivered, self.energy_received,
-            base_T_desired, dyn.base_T_probe, *self.spring.co_stiffnesses, V_ns, tau_ns, dyn.jacobian,
-            dyn.coriolis, dyn.gravity, dyn.M, T, self._joint, self._constants, p.energy_limit, p.power_limit,
-            p.tanks, p.compensate_gravity)
+            V, W, tau_ns, dyn.jacobian, dyn.coriolis, dyn.gravity, dyn.M, T, self._joint, self._constants,
+            p.energy_limit, p.power_limit, p.tanks, p.compensate_gravity)
         self.state = SaipState(
             time_s=time_s, kinetic_energy_j=T, spring_energy_j=lam * V, total_energy_j=T + lam * V,
             motion_power_w=motion_power, controller_power_w=controller_power, energy_scale=lam,

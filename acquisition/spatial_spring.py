@@ -55,9 +55,9 @@ def _axial(A, scale, out):
 
 
 @numba.njit(cache=True)
-def spring_terms(R, p, Go, Gt, Gc):
+def _spring_terms(R, p, Go, Gt, Gc):
     """Potential (J) and wrench (f, m) (6,) in frame c of the spring with co-stiffnesses Go, Gt, Gc at
-    d_T_c = (R (3, 3), p (3,)); see the module docstring. Callable from other jitted code."""
+    d_T_c = (R (3, 3), p (3,)); see the module docstring."""
     P = np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
     RT = R.T.copy()
     PR = _mm(P, R)
@@ -80,6 +80,21 @@ def spring_terms(R, p, Go, Gt, Gc):
     return V, out
 
 
+@numba.njit(cache=True)
+def _spring_between(base_T_desired, base_T_current, Go, Gt, Gc):
+    """:func:`_spring_terms` at d_T_c = base_T_desired^-1 base_T_current (both (4, 4))."""
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    for a in range(3):
+        p[a] = 0.0
+        for c in range(3):
+            p[a] += base_T_desired[c, a] * (base_T_current[c, 3] - base_T_desired[c, 3])
+        for b in range(3):
+            R[a, b] = (base_T_desired[0, a] * base_T_current[0, b] + base_T_desired[1, a] * base_T_current[1, b]
+                       + base_T_desired[2, a] * base_T_current[2, b])
+    return _spring_terms(R, p, Go, Gt, Gc)
+
+
 def co_stiffness(K: np.ndarray) -> np.ndarray:
     """G = tr(K)/2 I - K for a symmetric stiffness K (3, 3)."""
     return 0.5 * np.trace(K) * np.eye(3) - K
@@ -88,7 +103,7 @@ def co_stiffness(K: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class SpatialSpring:
     """A spatial spring with stiffness matrices ``rotational`` (N m/rad), ``translational`` (N/m) and
-    ``coupling`` (N), each (3, 3) symmetric and in the desired frame; ``co_stiffnesses`` their (Go, Gt, Gc)."""
+    ``coupling`` (N), each (3, 3) symmetric and in the desired frame."""
 
     rotational: np.ndarray
     translational: np.ndarray
@@ -100,8 +115,8 @@ class SpatialSpring:
             if K.shape != (3, 3) or not np.allclose(K, K.T):
                 raise ValueError(f"spatial spring {name} stiffness must be a symmetric 3x3 matrix, got {K!r}")
             object.__setattr__(self, name, K)
-        object.__setattr__(self, "co_stiffnesses", (co_stiffness(self.rotational), co_stiffness(self.translational),
-                                                    co_stiffness(self.coupling)))
+        object.__setattr__(self, "_G", (co_stiffness(self.rotational), co_stiffness(self.translational),
+                                        co_stiffness(self.coupling)))
 
     @classmethod
     def diagonal(cls, rotational: tuple, translational: tuple, coupling: tuple = (0.0, 0.0, 0.0)):
@@ -110,8 +125,12 @@ class SpatialSpring:
 
     def potential_and_wrench(self, R: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:
         """Energy (J) and wrench (f, m) on frame c in c coordinates (N, N m) for d_T_c = (R (3, 3), p (3,))."""
-        return spring_terms(np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(p, dtype=float),
-                            *self.co_stiffnesses)
+        return _spring_terms(np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(p, dtype=float), *self._G)
+
+    def between(self, base_T_desired: np.ndarray, base_T_current: np.ndarray) -> tuple[float, np.ndarray]:
+        """:meth:`potential_and_wrench` of frame c at ``base_T_current`` against d at ``base_T_desired``
+        ((4, 4) each, C-contiguous float64), in one compiled call (the controller's per-period use)."""
+        return _spring_between(base_T_desired, base_T_current, *self._G)
 
     def potential(self, d_T_c: np.ndarray) -> float:
         """Energy stored in the spring (J) at relative pose d_T_c (4, 4); zero at d_T_c = I."""
