@@ -121,14 +121,6 @@ def _voxel(volume, i, j, k):
     return volume[k, j, i]
 
 
-@numba.njit(cache=True, inline="always", error_model="numpy")
-def _label(labels, origin, inv_spacing, x, y, z):
-    """Nearest-voxel label at a phantom point; air outside the volume."""
-    return _voxel(labels, int(math.floor((x - origin[0]) * inv_spacing[0] + 0.5)),
-                  int(math.floor((y - origin[1]) * inv_spacing[1] + 0.5)),
-                  int(math.floor((z - origin[2]) * inv_spacing[2] + 0.5)))
-
-
 @numba.njit(cache=True, error_model="numpy")
 def _occupied(occupancy_volume, origin, inv_spacing, x, y, z):
     """Trilinear interpolation of the smoothed tissue indicator (uint8, 255 = tissue) at a phantom point,
@@ -190,14 +182,26 @@ def _lens_reverberation(rf, c, r_front, r_back, spacing_m, dz, two_k0):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n, out):
-    """Nearest-voxel labels of the material samples k < n below the skin point (sample k at depth
-    (k + 1/2) du below it), into ``out``: all n are looked up before the column logic uses them."""
+def _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n, out, flat):
+    """Nearest-voxel labels (air outside the volume) of the material samples k < n below the skin point
+    (sample k at depth (k + 1/2) du below it), into ``out``: all n are looked up before the column logic
+    uses them. The voxel indices are computed in a loop of their own (``flat``, (n,) scratch: the flat
+    index, -1 outside; the compiler vectorises it), then the labels gathered: 3x faster than both at once."""
+    nz, ny, nx = labels.shape
     px, py, pz = p[0], p[1], p[2]
     dx, dy, dw = direction[0], direction[1], direction[2]
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    sx, sy, sz = inv_spacing[0], inv_spacing[1], inv_spacing[2]
     for k in range(n):
         t = t_skin + (k + 0.5) * du
-        out[k] = _label(labels, origin, inv_spacing, px + t * dx, py + t * dy, pz + t * dw)
+        i = math.floor((px + t * dx - ox) * sx + 0.5)
+        j = math.floor((py + t * dy - oy) * sy + 0.5)
+        m = math.floor((pz + t * dw - oz) * sz + 0.5)
+        inside = (i >= 0.0) & (j >= 0.0) & (m >= 0.0) & (i < nx) & (j < ny) & (m < nz)
+        flat[k] = np.int64((m * ny + j) * nx + i) if inside else np.int64(-1)
+    voxels = labels.reshape(-1)
+    for k in range(n):
+        out[k] = voxels[flat[k]] if flat[k] >= 0 else AIR
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -220,11 +224,12 @@ def _add_scatter(rf, c, p, direction, rows, t_m, weight, occupancy_, m, inv_cell
 def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_step, amplitude, occupancy_,
                   compliance, points, direction, indentation, gel_gap_m, tolerance_m, dz, n_material,
                   support_depth_m, max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back,
-                  rf, coupled, stress, lab_u, comp_u, strain, zd, column, rows, t_m, weight, occupied, s_re, s_im):
+                  rf, coupled, stress, lab_u, comp_u, strain, zd, column, flat, rows, t_m, weight, occupied, s_re,
+                  s_im):
     """Complex reflectivity (rf: (N, C, 2) real and imaginary parts) of every scan line, before the PSF.
 
     The material column and the display are sampled at the same step ``dz`` (m). The remaining
-    arguments are scratch buffers: lab_u, comp_u, strain, column (n_material,), zd (n_material + 1,),
+    arguments are scratch buffers: lab_u, comp_u, strain, column, flat (n_material,), zd (n_material + 1,),
     rows, t_m, weight, occupied, s_re, s_im (N,).
     """
     du = dz
@@ -245,7 +250,7 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
         # The material column below the undeformed skin point, and its support.
         first_tissue = -1
         n_support = n_u
-        _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n_u, column)
+        _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n_u, column, flat)
         for k in range(n_u):
             lab = column[k]  # sample k is the segment [k du, (k + 1) du) below the skin
             if lab == AIR:
@@ -376,6 +381,7 @@ class UltrasoundSimulator:
         n_display = self.n_display
         self._scratch = (np.zeros(self.n_material, np.uint8), np.zeros(self.n_material),
                          np.zeros(self.n_material), np.zeros(self.n_material + 1), np.zeros(self.n_material, np.uint8),
+                         np.zeros(self.n_material, np.int64),
                          np.zeros(n_display, np.int64), np.zeros(n_display), np.zeros(n_display), np.zeros(n_display),
                          np.zeros(n_display), np.zeros(n_display))
 
@@ -470,8 +476,13 @@ class UltrasoundSimulator:
 
     def display(self, envelope: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Scanner display of an envelope (rows, columns): electronic noise, TGC, log compression -> uint8."""
-        noise = rng.standard_exponential(envelope.shape, dtype=np.float32)
-        power = envelope * envelope + self.noise_power * noise
-        level_db = 10.0 * np.log10(np.maximum(power, np.float32(1e-30))) + self.tgc_db  # 1e-30: -300 dB, black
-        scale = 255.0 / self.params.dynamic_range_db
-        return np.clip((level_db + self.params.dynamic_range_db) * scale, 0.0, 255.0).astype(np.uint8)
+        level = rng.standard_exponential(envelope.shape, dtype=np.float32)   # float32 in place from here on
+        level *= self.noise_power
+        level += envelope * envelope                       # power
+        np.maximum(level, np.float32(1e-30), out=level)    # 1e-30: -300 dB, black
+        np.log10(level, out=level)
+        level *= 10.0
+        level += self.tgc_db                               # dB after TGC
+        level += self.params.dynamic_range_db
+        level *= 255.0 / self.params.dynamic_range_db
+        return np.clip(level, 0.0, 255.0, out=level).astype(np.uint8)
