@@ -26,18 +26,30 @@ Force (per point, on the probe):
 - Hunt-Crossley damping: ``f_i = k_i delta_i (1 + 3/2 alpha d(delta_i)/dt)``, never pulling.
 - Coulomb friction (gel-lubricated skin), regularised below ``friction_velocity_m_per_s``.
 
-The wrench acts on the probe body in MuJoCo (``mj_applyFT``); :func:`flange_wrench` reports it as the
+The wrench acts on the probe body in MuJoCo: :func:`step_with_contact` runs a control period's physics
+steps in one compiled loop, each evaluating the contact and applying its wrench before ``mj_step``
+(MuJoCo's C functions called through their addresses in the library the ``mujoco`` package loaded: the
+same steps as the Python calls, bit for bit, without the Python overhead around a 4 us ``mj_step``; the
+loop lives here, next to the contact evaluation it compiles in, because numba's cache does not notice
+changes to a jitted function in another file). :func:`flange_wrench` reports the wrench as the
 force/torque sensor at the flange would. :func:`scanline_indentation` reduces the per-point penetration to
 one indentation per scan line for the ultrasound simulator.
 """
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
 
+import mujoco
 import numba
 import numpy as np
 import open3d as o3d
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
 from acquisition.probe import ProbeParams
 from pipeline.params import param
@@ -117,24 +129,51 @@ def flange_wrench(base_T_flange: np.ndarray, base_T_phantom: np.ndarray, base_T_
 _CLEARANCE_MARGIN_M = 1e-6
 
 
+class ContactBuffers(NamedTuple):
+    """What the contact evaluation reads and writes, N face points (see :func:`contact_wrench`).
+
+    face_points : (N, 3) in the probe frame, m. nearest, normal : (N, 3) the cached nearest surface points
+    and their triangles' outward normals, phantom frame; queried_at : (N, 3) where the face points were
+    when queried; clearance : (N,) a point's distance to the skin then if the query found it outside, else
+    -1, m; box : (2, 3) the skin's bounding box (min, max), m; coefficients : (7,) requery distance, point
+    area, E*, Hunt-Crossley alpha, friction coefficient and velocity, contact ramp. Written: points (N, 3)
+    the face points in the phantom frame, depth (N,) their penetration, m; wrench (6,) force, moment about
+    the probe origin, base coordinates; tissue_rotation (3, 3) base_R_phantom of that evaluation.
+    """
+
+    face_points: np.ndarray
+    nearest: np.ndarray
+    normal: np.ndarray
+    queried_at: np.ndarray
+    clearance: np.ndarray
+    box: np.ndarray
+    coefficients: np.ndarray
+    points: np.ndarray
+    depth: np.ndarray
+    wrench: np.ndarray
+    tissue_rotation: np.ndarray
+
+
 @numba.njit(cache=True, fastmath=True)
-def _contact_kernel(points, R_probe, p_probe, w_base, v_base, R_phantom, p_phantom, nearest, normal, queried_at,
-                    clearance, box, coefficients, x, depth, wrench):
+def contact_wrench(buffers, R_probe, p_probe, w_base, v_base, R_phantom, p_phantom):
     """One contact evaluation in a single pass over the face points (it runs every physics step).
 
     The probe pose (R_probe, p_probe) and velocity (w, v of its origin) are in the base frame, the tissue
-    pose (R_phantom, p_phantom) too. Fills the face points in the phantom frame ``x`` (N, 3), their
-    penetration ``depth`` (N,) and ``wrench`` (force, moment about the probe origin, base coordinates, (6,)).
-    If every face point is clear of the skin (outside the skin's bounding box ``box`` (2, 3) = (min, max),
-    or nearer to where it was queried than its ``clearance`` (N,), its distance to the skin then for a point
-    the query found outside, else -1), depth and wrench are zero. Otherwise returns False if a face point
-    has moved more than ``requery`` along the surface from where its nearest surface point was queried (the
-    caller then queries again and repeats). Every point force is proportional to the shared punch
-    stiffness k, which is known only after the pass, so the sums are taken for k = 1 and scaled.
+    pose (R_phantom, p_phantom) too; ``buffers`` a :class:`ContactBuffers`. Fills the face points in the
+    phantom frame, their penetration and the wrench. If every face point is clear of the skin (outside the
+    skin's bounding box, or nearer to where it was queried than its clearance), depth and wrench are zero.
+    Otherwise returns False if a face point has moved more than the requery distance along the surface
+    from where its nearest surface point was queried (the caller then queries again and repeats). Every
+    point force is proportional to the shared punch stiffness k, which is known only after the pass, so
+    the sums are taken for k = 1 and scaled.
     """
+    points, nearest, normal, queried_at = buffers.face_points, buffers.nearest, buffers.normal, buffers.queried_at
+    clearance, box, coefficients = buffers.clearance, buffers.box, buffers.coefficients
+    x, depth, wrench = buffers.points, buffers.depth, buffers.wrench
     requery, point_area, e_star, alpha, mu, v_slip, ramp = (coefficients[0], coefficients[1], coefficients[2],
                                                             coefficients[3], coefficients[4], coefficients[5],
                                                             coefficients[6])
+    buffers.tissue_rotation[:, :] = R_phantom
     R = np.zeros((3, 3))                          # phantom_R_probe = R_phantom^T R_probe
     t = np.zeros(3)                               # the probe origin, the velocities: in the phantom frame
     v = np.zeros(3)
@@ -209,6 +248,70 @@ def _contact_kernel(points, R_probe, p_probe, w_base, v_base, R_phantom, p_phant
     return True
 
 
+def _mujoco_function(name: str) -> int:
+    """Address of a C function of the MuJoCo library that ``import mujoco`` loaded."""
+    libraries = sorted(Path(mujoco.__file__).parent.glob("libmujoco*.so*")) + \
+        sorted(Path(mujoco.__file__).parent.glob("libmujoco*.dylib"))
+    if not libraries:
+        raise ImportError(f"no MuJoCo library (libmujoco*) next to {mujoco.__file__}; reinstall the mujoco package")
+    return ctypes.cast(getattr(ctypes.CDLL(str(libraries[0])), name), ctypes.c_void_p).value
+
+
+_MJ_STEP = _mujoco_function("mj_step")
+_MJ_OBJECT_VELOCITY = _mujoco_function("mj_objectVelocity")
+
+
+@intrinsic
+def _mj_step(typingctx, address, model, data):
+    """mj_step(model, data) through the function's address; model and data pointers as integers."""
+    def codegen(context, builder, signature, args):
+        i64 = ir.IntType(64)
+        function = builder.inttoptr(args[0], ir.FunctionType(ir.VoidType(), [i64, i64]).as_pointer())
+        builder.call(function, [args[1], args[2]])
+        return context.get_dummy_value()
+    return types.void(types.uintp, types.uintp, types.uintp), codegen
+
+
+@intrinsic
+def _mj_body_velocity(typingctx, address, model, data, body, result):
+    """mj_objectVelocity(model, data, mjOBJ_BODY, body, result, 0) through the function's address: the
+    body origin's (w, v) in world axes written to the (6,) float64 buffer at address ``result``."""
+    def codegen(context, builder, signature, args):
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        function = builder.inttoptr(args[0], ir.FunctionType(ir.VoidType(), [i64, i64, i32, i32, i64, i32])
+                                    .as_pointer())
+        builder.call(function, [args[1], args[2], ir.Constant(i32, int(mujoco.mjtObj.mjOBJ_BODY)),
+                                builder.trunc(args[3], i32), args[4], ir.Constant(i32, 0)])
+        return context.get_dummy_value()
+    return types.void(types.uintp, types.uintp, types.uintp, types.intp, types.uintp), codegen
+
+
+@numba.njit(cache=True)
+def _step_with_contact(mj_step, mj_object_velocity, model, data, steps, body, xmat, xpos, xfrc_applied, velocity,
+                       base_R_phantom, base_p_phantom, buffers):
+    """The loop of :func:`step_with_contact`; MuJoCo's xmat, xpos and xfrc_applied as numpy views."""
+    R = xmat[body].reshape((3, 3))
+    p = xpos[body]
+    for k in range(steps):
+        _mj_body_velocity(mj_object_velocity, model, data, body, velocity.ctypes.data)
+        if not contact_wrench(buffers, R, p, velocity[:3], velocity[3:], base_R_phantom, base_p_phantom):
+            return k
+        xfrc_applied[body] = buffers.wrench
+        _mj_step(mj_step, model, data)
+    return steps
+
+
+def step_with_contact(model: mujoco.MjModel, data: mujoco.MjData, steps: int, body: int, velocity: np.ndarray,
+                      base_R_phantom: np.ndarray, base_p_phantom: np.ndarray, buffers: ContactBuffers) -> int:
+    """Up to ``steps`` MuJoCo steps, each after applying the contact wrench to the probe ``body`` at its
+    origin (its centre of mass, so ``xfrc_applied`` is the wrench there); ``velocity`` a (6,) buffer for
+    the probe's (w, v), the tissue at (base_R_phantom (3, 3), base_p_phantom (3,)), C-contiguous float64.
+    Returns the number of steps made: fewer than ``steps`` when the contact needs a nearest-point query
+    (:meth:`TissueContact.requery`) before the next one."""
+    return _step_with_contact(_MJ_STEP, _MJ_OBJECT_VELOCITY, model._address, data._address, steps, body, data.xmat,
+                              data.xpos, data.xfrc_applied, velocity, base_R_phantom, base_p_phantom, buffers)
+
+
 class TissueContact:
     """Contact model of one probe against one tissue surface (phantom frame, metres).
 
@@ -238,32 +341,31 @@ class TissueContact:
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3d.core.Tensor(vertices_m), o3d.core.Tensor(faces.astype(np.uint32)))
         used = vertices_m[np.unique(faces)].astype(float)
-        self._box = np.stack([used.min(axis=0), used.max(axis=0)])   # the skin's bounding box (2, 3), m
         self.face_points_shape = probe.face_points_m(params.elevation_points).shape[:2]
         self.face_points_m = probe.face_points_m(params.elevation_points).reshape(-1, 3)
         self.point_area_m2 = probe.aperture_m * probe.elevation_m / len(self.face_points_m)
-        self._queried_at = np.full_like(self.face_points_m, 1e9)   # far away: the first call queries (finite: fastmath)
-        self._points = np.zeros_like(self.face_points_m)   # kernel outputs of the last evaluation
-        self._depth = np.zeros(len(self.face_points_m))
-        self._wrench = np.zeros(6)
-        self._last_R_phantom = np.eye(3)
-        self._coefficients = np.array([params.requery_distance_m, self.point_area_m2, params.effective_modulus_pa,
-                                       params.hunt_crossley_alpha_s_per_m, params.friction_coefficient,
-                                       params.friction_velocity_m_per_s, params.contact_ramp_m])
-        self._nearest = np.zeros_like(self.face_points_m)
-        self._normal = np.zeros_like(self.face_points_m)
-        self._clearance = np.full(len(self.face_points_m), -1.0)
+        n = len(self.face_points_m)
+        self.buffers = ContactBuffers(
+            face_points=self.face_points_m, nearest=np.zeros((n, 3)), normal=np.zeros((n, 3)),
+            queried_at=np.full((n, 3), 1e9),   # far away: the first evaluation near the skin queries (finite: fastmath)
+            clearance=np.full(n, -1.0), box=np.stack([used.min(axis=0), used.max(axis=0)]),
+            coefficients=np.array([params.requery_distance_m, self.point_area_m2, params.effective_modulus_pa,
+                                   params.hunt_crossley_alpha_s_per_m, params.friction_coefficient,
+                                   params.friction_velocity_m_per_s, params.contact_ramp_m]),
+            points=np.zeros((n, 3)), depth=np.zeros(n), wrench=np.zeros(6), tissue_rotation=np.eye(3))
         self.queries = 0
 
-    def _query(self, points_phantom: np.ndarray) -> None:
-        """Nearest surface points and their triangle normals for face points (N, 3), phantom frame."""
-        result = self._scene.compute_closest_points(o3d.core.Tensor(points_phantom.astype(np.float32)))
-        self._nearest = result["points"].numpy().astype(float)
-        self._normal = result["primitive_normals"].numpy().astype(float)
-        self._queried_at = points_phantom
-        offset = points_phantom - self._nearest
-        above = np.einsum("ij,ij->i", offset, self._normal) > 0.0   # above its triangle's plane: outside
-        self._clearance = np.where(above, np.linalg.norm(offset, axis=1), -1.0)
+    def requery(self) -> None:
+        """Nearest surface points and their triangle normals for the face points of the last evaluation
+        (which asked for them by returning False)."""
+        b = self.buffers
+        result = self._scene.compute_closest_points(o3d.core.Tensor(b.points.astype(np.float32)))
+        b.nearest[:] = result["points"].numpy()
+        b.normal[:] = result["primitive_normals"].numpy()
+        b.queried_at[:] = b.points
+        offset = b.queried_at - b.nearest
+        above = np.einsum("ij,ij->i", offset, b.normal) > 0.0   # above its triangle's plane: outside
+        b.clearance[:] = np.where(above, np.linalg.norm(offset, axis=1), -1.0)
         self.queries += 1
 
     def wrench_in_base(self, base_R_probe: np.ndarray, base_p_probe: np.ndarray, omega: np.ndarray,
@@ -273,18 +375,16 @@ class TissueContact:
         ``velocity`` (base frame, the tissue at rest) against the tissue at (base_R_phantom (3, 3),
         base_p_phantom (3,)); all C-contiguous float64. The returned array is overwritten by the next call;
         the per-point penetration is kept for :meth:`last_state`."""
-        while not _contact_kernel(self.face_points_m, base_R_probe, base_p_probe, omega, velocity, base_R_phantom,
-                                  base_p_phantom, self._nearest, self._normal, self._queried_at,
-                                  self._clearance, self._box, self._coefficients, self._points, self._depth, self._wrench):
-            self._query(self._points.copy())
-        self._last_R_phantom = base_R_phantom
-        return self._wrench
+        while not contact_wrench(self.buffers, base_R_probe, base_p_probe, omega, velocity, base_R_phantom,
+                                 base_p_phantom):
+            self.requery()
+        return self.buffers.wrench
 
     def last_state(self) -> ContactState:
         """The contact of the last evaluation, in the phantom frame."""
-        R = self._last_R_phantom.T
-        return ContactState(self._depth.reshape(self.face_points_shape).copy(), R @ self._wrench[:3],
-                            R @ self._wrench[3:])
+        b = self.buffers
+        R = b.tissue_rotation.T
+        return ContactState(b.depth.reshape(self.face_points_shape).copy(), R @ b.wrench[:3], R @ b.wrench[3:])
 
     def evaluate(self, phantom_T_probe: np.ndarray, velocity_phantom: np.ndarray = np.zeros(6)) -> ContactState:
         """Contact at probe pose ``phantom_T_probe`` (4, 4) moving with ``velocity_phantom`` = (v, w) of the

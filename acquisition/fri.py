@@ -9,6 +9,10 @@ so the same controller would run on the real robot behind an FRI client.
 (1 kHz by default, a whole number of steps per period) and, if given a tissue contact model, applies the
 probe-tissue wrench to the probe body every physics step. Its external-torque estimate is the exact
 joint-space image of that wrench; its simulated force/torque sensor at the flange reports the wrench.
+
+With contact, one period's physics steps run in one compiled loop
+(:func:`acquisition.contact.step_with_contact`), which leaves it only when the contact wants a
+nearest-point query.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
-from acquisition.contact import ContactState, TissueContact, flange_wrench
+from acquisition.contact import ContactState, TissueContact, flange_wrench, step_with_contact
 from acquisition.scene import Scene
 
 
@@ -98,23 +102,25 @@ class MujocoRobot:
     def command(self, tau: np.ndarray) -> None:
         m, d, scene = self.scene.model, self.scene.data, self.scene
         d.ctrl[:] = tau
+        contact = self.contact_model
+        if contact is None:
+            for _ in range(self.steps_per_period):
+                mujoco.mj_step(m, d)
+            return
         body = scene.probe_body
         base_R_phantom = np.ascontiguousarray(scene.base_T_phantom[:3, :3])
         base_p_phantom = np.ascontiguousarray(scene.base_T_phantom[:3, 3])
-        # views into MuJoCo's buffers, valid for the whole period
-        R, p, wrench = d.xmat[body].reshape(3, 3), d.xpos[body], d.xfrc_applied[body]
-        omega, velocity = self._velocity[:3], self._velocity[3:]
-        contact, obj, vel = self.contact_model, mujoco.mjtObj.mjOBJ_BODY, mujoco.mj_objectVelocity
-        for _ in range(self.steps_per_period):
-            if contact is not None:
-                # the probe body's centre of mass is its origin, so xfrc_applied is the wrench at the origin
-                vel(m, d, obj, body, self._velocity, 0)
-                wrench[:] = contact.wrench_in_base(R, p, omega, velocity, base_R_phantom, base_p_phantom)
-            mujoco.mj_step(m, d)
-        if self.contact_model is not None:
-            self._contact_pending = True
-            self._tau_ext[:] = 0.0
-            mujoco.mj_applyFT(m, d, wrench[:3], wrench[3:], p, body, self._tau_ext)
+        done = 0
+        while True:
+            done += step_with_contact(m, d, self.steps_per_period - done, body, self._velocity, base_R_phantom,
+                                      base_p_phantom, contact.buffers)
+            if done == self.steps_per_period:
+                break
+            contact.requery()
+        self._contact_pending = True
+        self._tau_ext[:] = 0.0
+        wrench = d.xfrc_applied[body]
+        mujoco.mj_applyFT(m, d, wrench[:3], wrench[3:], d.xpos[body], body, self._tau_ext)
 
     def flange_force_torque(self) -> np.ndarray:
         """The flange force/torque sensor: contact (f, m) on the probe in flange coordinates, (6,)."""
