@@ -1,5 +1,6 @@
 """Probe-tissue contact: flat-punch force, Hunt-Crossley damping, friction, F/T sensor, and in the loop."""
 
+import mujoco
 import numpy as np
 import pytest
 import trimesh
@@ -201,3 +202,37 @@ def test_patient_movement_into_the_probe_keeps_the_force_bounded_by_the_energy_l
     assert forces[after].max() <= bound * 1.02
     assert min(s.energy_scale for s in states[300:]) < 0.1
     assert free[-1] > 1.4 * bound  # without the limit the probe keeps pressing much harder
+
+
+def test_the_compiled_physics_loop_steps_as_mujocos_python_calls_do():
+    # two copies of the pressing scene: one run by MujocoRobot (step_with_contact: mj_objectVelocity and
+    # mj_step called from compiled code), one stepped here through MuJoCo's Python bindings
+    model = RobotModel()
+    home = model.base_T_probe(HOME_Q)
+    base_T_phantom = se3.make(None, [home[0, 3], home[1, 3], home[2, 3] - 0.002])   # the face 2 mm inside
+    box = slab()
+    scenes = [Scene(SceneParams(), box.vertices, box.faces, base_T_phantom) for _ in range(2)]
+    contacts = [TissueContact(box.vertices, box.faces, PROBE) for _ in range(2)]
+    for scene in scenes:
+        scene.reset(HOME_Q)
+    robot = MujocoRobot(scenes[0], 0.005, contacts[0])
+    m, d = scenes[1].model, scenes[1].data
+    body = scenes[1].probe_body
+    velocity = np.zeros(6)
+    R, p = np.ascontiguousarray(base_T_phantom[:3, :3]), np.ascontiguousarray(base_T_phantom[:3, 3])
+    rng = np.random.default_rng(3)
+    forces = []
+    for _ in range(40):
+        tau = model.dynamics(d.qpos, np.zeros(7)).gravity + rng.normal(0.0, 2.0, 7)   # holding, jittered
+        robot.command(tau)
+        d.ctrl[:] = tau
+        for _ in range(5):
+            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, body, velocity, 0)
+            d.xfrc_applied[body] = contacts[1].wrench_in_base(d.xmat[body].reshape(3, 3), d.xpos[body],
+                                                              velocity[:3], velocity[3:], R, p)
+            mujoco.mj_step(m, d)
+        assert np.array_equal(scenes[0].data.qpos, d.qpos) and np.array_equal(scenes[0].data.qvel, d.qvel)
+        assert np.array_equal(robot.contact.penetration_m, contacts[1].last_state().penetration_m)
+        forces.append(robot.contact.normal_force_n)
+    assert max(forces) > 0.5 and scenes[0].data.time == pytest.approx(0.2)
+    assert contacts[0].queries == contacts[1].queries > 0

@@ -51,6 +51,23 @@ def test_pinocchio_and_mujoco_agree_at_random_configurations(model, scene):
         assert dyn.kinetic_energy == pytest.approx(0.5 * dq @ M @ dq, rel=1e-9)
 
 
+def test_dynamics_are_pinocchios_compute_all_terms(model):
+    data = model.model.createData()
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        q, dq = rng.uniform(model.q_min, model.q_max), rng.normal(size=7)
+        dyn = model.dynamics(q, dq)
+        pin.computeAllTerms(model.model, data, q, dq)
+        pin.updateFramePlacement(model.model, data, model.probe_frame)
+        M = np.triu(data.M) + np.triu(data.M, 1).T
+        # the same arithmetic: bit for bit
+        assert np.array_equal(dyn.M, M) and np.array_equal(dyn.gravity, data.g)
+        assert np.array_equal(dyn.coriolis, data.nle - data.g)
+        assert np.array_equal(dyn.base_T_probe, data.oMf[model.probe_frame].homogeneous)
+        assert np.array_equal(dyn.jacobian, pin.getFrameJacobian(model.model, data, model.probe_frame, pin.LOCAL))
+        assert dyn.kinetic_energy == pytest.approx(0.5 * dq @ M @ dq, rel=1e-12)
+
+
 def test_description_matches_the_data_sheet(model):
     assert np.allclose(np.degrees(model.q_max), [170, 120, 170, 120, 170, 120, 175], atol=1e-4)
     assert np.allclose(model.q_min, -model.q_max)
