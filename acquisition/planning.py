@@ -7,7 +7,10 @@ plane perpendicular to the ray direction (default +z of the surface frame: upwar
 robot scans a prone patient from underneath). Rays cast along that direction meet the surface; the
 hits are the probe positions. Orientation per the paper:
 
-- z: the normal of the intersected triangle, from its vertices, pointing into the tissue;
+- z: the normal of the intersected triangle, from its vertices, pointing into the tissue; or, with
+  ``normal_radius_m`` > 0, the area-weighted mean normal of the skin within that radius of the hit
+  (:meth:`acquisition.raycast.SurfaceRaycaster.mean_normal_in`): on an MRI surface the single triangles
+  carry the voxel staircase, several degrees from one 2 mm waypoint to the next;
 - x = z × (unit vector to the next waypoint), normalised; y = z × x (right-handed);
 - the last waypoint of a pass keeps the previous direction;
 - with ``continuous_roll``, a pass whose x would point against the previous pass's last x takes
@@ -75,6 +78,9 @@ class PlanParams:
     line_spacing_m: float = param(0.01, lo=1e-4, hi=1.0, doc="raster distance between passes, m")
     margin_m: float = param(0.005, lo=0.0, hi=1.0, doc="inset from the extent's edge for unset lengths, m")
     waypoint_spacing_m: float = param(0.002, lo=1e-5, hi=0.1, doc="arc length between waypoints, m")
+    normal_radius_m: float = param(0.0, lo=0.0, hi=0.05,
+                                   doc="probe z from the mean skin normal within this radius of the hit, m "
+                                       "(0: the intersected triangle's normal, the paper's choice)")
     ray_direction: tuple[float, float, float] = param((0.0, 0.0, 1.0), lo=-1.0, hi=1.0,
                                                       doc="ray direction in the surface frame (normalised)")
     drop_misses: bool = param(False, doc="drop rays that miss the surface instead of failing")
@@ -171,12 +177,17 @@ def plan_path(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams,
             even = cast(uv_even)
             missed.append(uv_even[~even.hit])
             _check_entering(even, R[:, 2], params)
-            steep = even.hit & (even.normal_in @ R[:, 2] < cos_max_tilt - 1e-12)
+            normal_in = even.normal_in
+            if params.normal_radius_m > 0 and even.hit.any():
+                normal_in = normal_in.copy()
+                normal_in[even.hit] = raycaster.mean_normal_in(even.points_m[even.hit], even.triangle[even.hit],
+                                                               params.normal_radius_m)
+            steep = even.hit & (normal_in @ R[:, 2] < cos_max_tilt - 1e-12)
             tilt_dropped += int(steep.sum())
             for sub in _hit_runs(even.hit & ~steep):
                 if len(sub) < 2:
                     continue
-                pose = _oriented_poses(even.points_m[sub], even.normal_in[sub])
+                pose = _oriented_poses(even.points_m[sub], normal_in[sub])
                 if params.continuous_roll and poses and pose[0, :3, 0] @ poses[-1][-1, :3, 0] < 0:
                     pose[:, :3, :2] *= -1      # x = -(z × t): the probe does not turn half a turn between passes
                 poses.append(pose)

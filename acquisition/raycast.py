@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError
 
@@ -86,6 +87,8 @@ class SurfaceRaycaster:
         self.outward_normals[usable] = cross[usable] / area2[usable, None]
         # Embree runs in float32: shift to the mesh centre so float32 keeps the most digits near it.
         self._centre = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+        self._centroids: cKDTree | None = None   # of the usable triangles, for mean_normal_in (built on use)
+        self._area_normals_in = np.zeros((0, 3))   # area x inward normal of the usable triangles, m^2
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3d.core.Tensor((vertices - self._centre).astype(np.float32)),
                                   o3d.core.Tensor(self.faces[self._scene_faces].astype(np.uint32)))
@@ -115,6 +118,31 @@ class SurfaceRaycaster:
             origins, directions, ids, found["t_hit"].numpy(), self._scene_faces, self.faces, self.vertices_m,
             self.outward_normals)
         return RayHits(hit=hit, distance_m=distance, points_m=points, triangle=triangle, normal_in=normal_in)
+
+    def mean_normal_in(self, points_m: np.ndarray, triangle: np.ndarray, radius_m: float) -> np.ndarray:
+        """The skin's mean inward normal around surface points: (N, 3) unit vectors.
+
+        For each point (N, 3) on the surface and its triangle (N,), the area-weighted mean of the inward
+        normals of its own triangle and of the triangles whose centroid lies within ``radius_m`` of the
+        point and which face the same side (normals less than 90 deg from its own, so a thin fold's far
+        side does not count). On a voxel-derived (MRI) surface a single triangle's normal carries the
+        voxel staircase; the mean over the probe's footprint is the surface the probe face rests on.
+        """
+        if self._centroids is None:
+            a, b, c = (self.vertices_m[self.faces[self._scene_faces, k]] for k in range(3))
+            self._centroids = cKDTree((a + b + c) / 3.0)
+            area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+            self._area_normals_in = -area[:, None] * self.outward_normals[self._scene_faces]
+        points = np.atleast_2d(np.asarray(points_m, float))
+        triangle = np.asarray(triangle, np.int64)
+        own = np.searchsorted(self._scene_faces, triangle)   # hit triangles are usable ones
+        mean = np.empty_like(points)
+        for i, near in enumerate(self._centroids.query_ball_point(points, radius_m)):
+            near = np.union1d(near, own[i]).astype(np.int64)
+            normals = self._area_normals_in[near]
+            total = normals[normals @ self._area_normals_in[own[i]] > 0.0].sum(axis=0)
+            mean[i] = total / np.linalg.norm(total)
+        return mean
 
 
 @numba.njit(cache=True, nogil=True)

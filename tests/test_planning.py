@@ -1,5 +1,8 @@
 """Path planning: waypoint frames per the paper, even spacing, path kinds, the four variants, misses."""
 
+import dataclasses
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -268,3 +271,29 @@ def test_waypoints_tilted_past_the_limit_are_dropped_and_counted():
     with pytest.raises(PlanError, match="max_tilt_deg"):
         plan_path(vertices, faces, PlanParams(path="radial", radius_m=0.04, centre_m=(0.03, 0.0), max_tilt_deg=1.0,
                                               radial_passes=1, direction_deg=90.0))
+
+
+def _normal_roughness_deg(path) -> float:
+    """Mean second difference of the probe z axis from waypoint to waypoint within a pass, deg."""
+    rough = []
+    for k in np.unique(path.segment):
+        z = path.phantom_T_probe[path.segment == k, :3, 2]
+        rough.append(np.linalg.norm(z[2:] - 2 * z[1:-1] + z[:-2], axis=1))
+    return float(np.degrees(np.concatenate(rough).mean()))
+
+
+def test_mean_skin_normal_smooths_the_orientation_on_the_breast_mri():
+    from acquisition.tissue_models import load_tissue_model
+    from pipeline.config import load_config
+    cfg = load_config(Path(__file__).resolve().parents[1] / "data" / "configs" / "default.toml")
+    tissue = load_tissue_model(cfg)
+    params = dataclasses.replace(cfg.plan, drop_unreachable=False, radial_passes=2, max_tilt_deg=90.0)
+    single = plan_path(tissue.surface_vertices_m, tissue.surface_faces, params)
+    footprint = plan_path(tissue.surface_vertices_m, tissue.surface_faces,
+                          dataclasses.replace(params, normal_radius_m=0.005))
+    # the same hits, only z differs; the triangles' normals jump several degrees per 2 mm step
+    assert np.array_equal(single.phantom_T_probe[:, :3, 3], footprint.phantom_T_probe[:, :3, 3])
+    assert _normal_roughness_deg(single) > 3.0
+    assert _normal_roughness_deg(footprint) < 0.25 * _normal_roughness_deg(single)
+    for pose in footprint.phantom_T_probe[:5]:
+        assert np.allclose(pose[:3, :3].T @ pose[:3, :3], np.eye(3), atol=1e-12)

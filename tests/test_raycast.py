@@ -165,3 +165,44 @@ def test_degenerate_triangles_are_skipped_with_original_indices():
     faces = np.array([[0, 1, 3], [0, 1, 2]])          # the first is degenerate (collinear)
     hits = SurfaceRaycaster(vertices, faces).cast(np.array([[0.2, 0.2, -1]]), np.array([0, 0, 1.0]))
     assert hits.hit[0] and hits.triangle[0] == 1
+
+
+def test_mean_normal_on_a_sphere_is_radial_and_on_a_voxel_staircase_is_the_plane():
+    # sphere: the mean over any radius is the inward radial direction (up to the tessellation)
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.06)
+    raycaster = SurfaceRaycaster(sphere.vertices, sphere.faces)
+    rng = np.random.default_rng(4)
+    directions = random_directions(rng, 40, np.array([0.0, 0.0, 1.0]), 1.2)
+    hits = raycaster.cast(-0.2 * directions, directions)
+    for radius in (0.005, 0.01):
+        mean = raycaster.mean_normal_in(hits.points_m, hits.triangle, radius)
+        assert np.degrees(angle_between(mean, -hits.points_m)).max() < 0.5   # the cap's ragged rim
+    # a plane tilted 20 deg, voxelised on a 1 mm grid and tessellated by marching cubes: single triangles
+    # follow the staircase (steps every 2.7 mm), the mean over 5 mm follows the plane
+    from skimage.measure import marching_cubes
+    normal_out = np.array([np.sin(np.radians(20.0)), 0.0, -np.cos(np.radians(20.0))])
+    grid = np.mgrid[0:40, 0:40, 0:40].transpose(1, 2, 3, 0) * 1e-3 - 0.02
+    inside = (grid @ normal_out < 0.0).astype(float)   # a voxel mask, as an MRI segmentation gives
+    verts, faces, _, _ = marching_cubes(inside, level=0.5, spacing=(1e-3,) * 3)
+    verts -= 0.02
+    if np.mean(np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+               @ normal_out) < 0:
+        faces = faces[:, ::-1]                      # outward = towards +normal_out (out of the mask)
+    staircase = SurfaceRaycaster(verts, faces)
+    uv = rng.uniform(-0.008, 0.008, (30, 2))
+    hits = staircase.cast(np.column_stack([uv, np.full(30, -0.05)]), np.array([0.0, 0.0, 1.0]))
+    assert hits.hit.all()
+    single = np.degrees(angle_between(hits.normal_in, np.broadcast_to(-normal_out, (30, 3))))
+    mean = staircase.mean_normal_in(hits.points_m, hits.triangle, 0.005)
+    assert single.max() > 10.0
+    assert single.max() > 20.0                      # the staircase's facets: 45 deg from the grid axes
+    assert np.degrees(angle_between(mean, np.broadcast_to(-normal_out, (30, 3)))).max() < 2.5
+
+
+def test_mean_normal_leaves_out_the_far_side_of_a_thin_fold():
+    # a 1 mm thin box: the top face's mean normal over 5 mm does not mix in the bottom face
+    slab = trimesh.creation.box(extents=(0.04, 0.04, 0.001))
+    raycaster = SurfaceRaycaster(slab.vertices, slab.faces)
+    hits = raycaster.cast(np.array([[0.003, -0.002, -0.05]]), np.array([0.0, 0.0, 1.0]))
+    mean = raycaster.mean_normal_in(hits.points_m, hits.triangle, 0.005)
+    assert np.allclose(mean, [[0.0, 0.0, 1.0]], atol=1e-12)
