@@ -12,8 +12,10 @@ approach, descend, settle, scan, lift, retract and the final hold included); ``r
 the same over the process's CPU time, which other jobs on a shared machine disturb less.
 ``breakdown_ms_per_sim_s`` splits the wall time per simulated second (of the fastest run) into
 
-- ``physics``: MuJoCo stepping behind the FRI-like interface (``fri.command`` without the contact),
-- ``contact``: the probe-tissue contact wrench every physics step, with its nearest-point queries,
+- ``physics``: MuJoCo stepping behind the FRI-like interface with the probe-tissue contact wrench every
+  physics step (one compiled loop per control period, :func:`acquisition.contact.step_with_contact`),
+  without the contact's nearest-point queries,
+- ``contact``: the contact's nearest-point queries (open3d),
 - ``saip``: the SAIP controller (pinocchio dynamics, spatial spring, energy/power limits, tanks),
 - ``ultrasound``: the simulated frame (geometric gap, reflectivity, PSF, display),
 - ``confidence``: the confidence map,
@@ -81,11 +83,11 @@ def _one_run(length_m: float, reference_confidence: bool = False) -> dict:
     truth, loop = _setup(length_m, reference_confidence)
     session, images = loop.session, loop.images
     fri, contact = session.fri, session.fri.contact_model
-    timers = {"command": _Timed(fri.command), "contact": _Timed(contact.wrench_in_base),
+    timers = {"command": _Timed(fri.command), "contact": _Timed(contact.requery),
               "saip": _Timed(session.controller.step), "frame": _Timed(images.simulator.frame),
               "gap": _Timed(images.simulator.indentation), "confidence": _Timed(images.confidence),
               "servo_step": _Timed(loop.servo.step)}
-    fri.command, contact.wrench_in_base = timers["command"], timers["contact"]
+    fri.command, contact.requery = timers["command"], timers["contact"]
     session.controller.step, loop.servo.step = timers["saip"], timers["servo_step"]
     images.simulator.frame, images.simulator.indentation = timers["frame"], timers["gap"]
     images.confidence = timers["confidence"]
