@@ -8,11 +8,14 @@ joint towards the middle of its range, so the solver does not run into a limit a
 - the pose cannot be reached (residual above the tolerance after the iterations), or
 - reaching it needs a joint within ``limit_margin_rad`` of its limit.
 
-The error names the waypoint (index, arc length, position) and the reason.
+The error names the waypoint (index, arc length, position) and the reason. Accepted paths are
+remembered per process (:func:`check_path`): the repeated scans of one plan (an experiment's
+repetitions) do not solve the same inverse kinematics again (~2 s per scan of the paper phantom).
 """
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +24,11 @@ import pinocchio as pin
 from acquisition.robot_model import HOME_Q
 from pipeline.errors import InputError
 from pipeline.params import param
+
+
+# check_path's accepted paths by the digest of their inputs, oldest first (this process only)
+_ACCEPTED: dict[bytes, np.ndarray] = {}
+_ACCEPTED_MAX = 32
 
 
 class ReachabilityError(InputError):
@@ -88,7 +96,15 @@ def solve_ik(model: pin.Model, data: pin.Data, frame_id: int, base_T_target: np.
 def check_path(model: pin.Model, data: pin.Data, frame_id: int, waypoints: np.ndarray, s_m: np.ndarray,
                q_start: np.ndarray, params: ReachabilityParams) -> np.ndarray:
     """Joint solutions (N, nq) for every waypoint (N, 4, 4); raises :class:`ReachabilityError` naming the
-    first waypoint that is out of reach or needs a joint past its limit (minus the margin)."""
+    first waypoint that is out of reach or needs a joint past its limit (minus the margin).
+
+    The solutions of an accepted path are kept (per process, the last 32): the same model (its serialised
+    kinematics, limits and inertias), frame, waypoints, start and settings return a copy of them without
+    solving again; ``s_m`` only names a refused waypoint.
+    """
+    key = _inputs_digest(model, frame_id, waypoints, q_start, params)
+    if key in _ACCEPTED:
+        return _ACCEPTED[key].copy()
     solutions = []
     q = np.asarray(q_start, float)
     for i, base_T_probe in enumerate(waypoints):
@@ -101,7 +117,21 @@ def check_path(model: pin.Model, data: pin.Data, frame_id: int, waypoints: np.nd
             raise ReachabilityError(f"{where}: {reason}; move the phantom/patient within reach or replan "
                                     f"the path (the robot has not moved)")
         solutions.append(q)
-    return np.array(solutions)
+    solutions = np.array(solutions)
+    if len(_ACCEPTED) >= _ACCEPTED_MAX:
+        del _ACCEPTED[next(iter(_ACCEPTED))]
+    _ACCEPTED[key] = solutions.copy()
+    return solutions
+
+
+def _inputs_digest(model: pin.Model, frame_id: int, waypoints: np.ndarray, q_start: np.ndarray,
+                   params: ReachabilityParams) -> bytes:
+    """SHA-1 of everything :func:`check_path`'s solutions depend on (2 ms, mostly serialising the model)."""
+    h = hashlib.sha1(model.saveToString().encode())
+    for part in (np.int64(frame_id), np.ascontiguousarray(waypoints, float), np.ascontiguousarray(q_start, float)):
+        h.update(part.tobytes())
+    h.update(repr(params).encode())
+    return h.digest()
 
 
 def reachable_mask(model: pin.Model, data: pin.Data, frame_id: int, waypoints: np.ndarray, q_start: np.ndarray,

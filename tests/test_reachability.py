@@ -89,3 +89,30 @@ def test_reachable_mask_leaves_out_refused_waypoints_and_the_rest_passes_check_p
     assert len(reasons) == 1 and "out of the robot's reach" in reasons[0]
     s = np.arange(int(keep.sum())) * 0.01
     assert check_path(model, data, fid, waypoints[keep], s, Q_ELBOW_SIDE, params).shape == (4, 7)
+
+
+def test_an_accepted_path_is_not_solved_again(robot, monkeypatch):
+    import acquisition.reachability as reachability
+
+    model, data, fid = robot
+    waypoints = np.stack([_fk(robot, Q_ELBOW_SIDE + d) for d in (0.0, 0.05)])
+    s = np.array([0.0, 0.01])
+    params = ReachabilityParams(check_offsets_m=(0.0, 0.01))
+    first = check_path(model, data, fid, waypoints, s, Q_ELBOW_SIDE, params)
+    calls = []
+    real_solve = reachability.solve_ik
+    monkeypatch.setattr(reachability, "solve_ik", lambda *a, **k: calls.append(1) or real_solve(*a, **k))
+    again = check_path(model, model.createData(), fid, waypoints.copy(), s, Q_ELBOW_SIDE.copy(), params)
+    assert not calls and np.array_equal(again, first)
+    again[:] = 0.0   # the caller's copy: the kept solutions are unchanged
+    assert np.array_equal(check_path(model, data, fid, waypoints, s, Q_ELBOW_SIDE, params), first) and not calls
+    # any input the solutions depend on solves again: the start, the waypoints, the settings, the model
+    changed = model.copy()
+    changed.upperPositionLimit[6] -= 0.01
+    for args in ((model, waypoints, Q_ELBOW_SIDE + 0.01, params), (model, waypoints[::-1], Q_ELBOW_SIDE, params),
+                 (model, waypoints, Q_ELBOW_SIDE, ReachabilityParams(check_offsets_m=(0.0,))),
+                 (changed, waypoints, Q_ELBOW_SIDE, params)):
+        calls.clear()
+        m, w, q0, p = args
+        check_path(m, m.createData(), fid, w, s, q0, p)
+        assert calls
