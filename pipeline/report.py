@@ -236,6 +236,7 @@ def _scan_section(scan, f: dict | None, figures_dir: Path) -> list[str]:
              f"| contact force | mean {get('force_mean_scan_n', '{:.2f}')} N in contact, "
              f"max {get('force_max_n', '{:.2f}')} N |",
              f"| closest approach of the arm to the bed (< 0: overlapping) | {_closest_bed(f)} |",
+             f"| probe jitter about its 0.5 s course (along the path) | {_jitter(f)} |",
              f"| energy peak E_tot | {against('energy_max_j', 'energy_limit_j', 'J')} |",
              f"| power peak P_m | {against('power_max_w', 'power_limit_w', 'W')} |",
              f"| energy limit active (lambda < 1) | {get('lambda_active_fraction', '{:.1f} %', 100)} of control "
@@ -248,6 +249,12 @@ def _scan_section(scan, f: dict | None, figures_dir: Path) -> list[str]:
     if scan.control.get("time") is not None and len(scan.control["time"]):
         names.append(_energy_power_figure(scan, config, figures_dir / "scan_energy_power.png"))
     return lines + [f"![scan]({FIGURE_DIR}/{p.name})" for p in names] + [""]
+
+
+def _jitter(f: dict) -> str:
+    if "probe_jitter_scan_mm" not in f:
+        return "not recorded"
+    return f"{f['probe_jitter_scan_mm']:.2f} mm rms ({f['probe_jitter_source']})"
 
 
 def _closest_bed(f: dict) -> str:

@@ -82,7 +82,8 @@ def scan_figures(scan: Scan) -> dict:
     A frame is in contact when its contact force is positive; the indentation is averaged over coupled
     scan lines. lambda is active below 1 (energy limit), beta above 1 (power limit). The arm's closest
     approach to the bed (``arm_bed_clearance_min_mm``, its link and time) is the scan's own over every
-    phase (its attributes), else the recorded frames'.
+    phase (its attributes), else the recorded frames'. ``probe_jitter_scan_mm``: how much the probe shakes
+    about its own course along the passes (:func:`probe_jitter_m`).
     """
     frames, control = scan.frames, scan.control
     in_scan = scan_phase_mask(scan)
@@ -118,11 +119,46 @@ def scan_figures(scan: Scan) -> dict:
         out["beta_active_fraction"] = float(np.mean(control["beta"] > 1.0 + 1e-9))
         out["beta_max"] = float(np.max(control["beta"]))
     out.update(_closest_bed_approach(scan))
+    out.update(_probe_jitter(scan, in_scan))
     if "tank_energy_j" in control and len(control["tank_energy_j"]):
         out["tank_min_j"] = float(np.min(control["tank_energy_j"]))
         if "tank_threshold_j" in saip:
             out["tank_threshold_j"] = float(saip["tank_threshold_j"])
     return out
+
+
+JITTER_WINDOW_S = 0.5   # the probe path's own course: its moving average over this window
+
+
+def probe_jitter_m(times_s: np.ndarray, positions_m: np.ndarray, window_s: float = JITTER_WINDOW_S) -> np.ndarray:
+    """Deviation (N', 3) of a probe path (N, 3) sampled at ``times_s`` (N,) from its centred moving average
+    over ``window_s`` (an odd number of samples, at least 3): the shaking about the path's own course, m.
+    The N' samples whose window lies inside the path; empty when the path is shorter than a window."""
+    period = float(np.median(np.diff(times_s))) if len(times_s) > 1 else window_s
+    k = 2 * int(round(window_s / period / 2.0)) + 1 if period > 0 else 3
+    k = max(k, 3)
+    if len(positions_m) <= k:
+        return np.zeros((0, 3))
+    cumulative = np.vstack([np.zeros(3), np.cumsum(positions_m, axis=0)])
+    mean = (cumulative[k:] - cumulative[:-k]) / k
+    return positions_m[k // 2:k // 2 + len(mean)] - mean
+
+
+def _probe_jitter(scan: Scan, in_scan: np.ndarray) -> dict:
+    """RMS probe jitter (:func:`probe_jitter_m`) over the passes (runs of SCAN frames), mm, from the true
+    pose where the scan has it (simulation), else the tracked one (which adds the tracking noise)."""
+    truth = scan.ground_truth.get("base_T_probe")
+    source, poses = ("true pose", truth) if truth is not None and len(truth) == scan.n_frames else \
+        ("tracked pose", scan.frames.get("base_T_probe"))
+    if poses is None or not in_scan.any():
+        return {}
+    index = np.flatnonzero(in_scan)
+    passes = np.split(index, np.flatnonzero(np.diff(index) > 1) + 1)
+    deviation = np.concatenate([probe_jitter_m(scan.frames["time"][p], poses[p, :3, 3]) for p in passes])
+    if not len(deviation):
+        return {}
+    return {"probe_jitter_scan_mm": float(np.sqrt(np.mean(np.sum(deviation ** 2, axis=1))) * 1e3),
+            "probe_jitter_source": source}
 
 
 def _closest_bed_approach(scan: Scan) -> dict:

@@ -235,3 +235,17 @@ def test_cli(run_dir, tmp_path, capsys):
     assert (run_dir / "report.md").is_file()
     assert cli.main(["report", str(tmp_path / "nowhere")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_probe_jitter_is_the_deviation_from_the_centred_moving_average():
+    from pipeline.summary import probe_jitter_m
+    t = np.arange(0.0, 20.0, 1 / 24)                       # 24 Hz frames
+    line = np.column_stack([0.01 * t, -0.004 * t, np.full_like(t, 0.8)])
+    assert np.abs(probe_jitter_m(t, line)).max() < 1e-12   # a straight path at constant speed: none
+    # a 1.5 Hz shake of amplitude 1 mm across it: the 13-frame average keeps sinc-like gain g of it
+    k, f, amplitude = 13, 1.5, 1e-3
+    shake = line + np.outer(amplitude * np.sin(2 * np.pi * f * t), [0.0, 1.0, 0.0])
+    gain = np.sin(np.pi * f * k / 24) / (k * np.sin(np.pi * f / 24))   # the average of k samples of a sine
+    rms = np.sqrt(np.mean(np.sum(probe_jitter_m(t, shake) ** 2, axis=1)))
+    assert rms == pytest.approx((1 - gain) * amplitude / np.sqrt(2), rel=0.02)
+    assert probe_jitter_m(t[:10], line[:10]).shape == (0, 3)   # shorter than a window
