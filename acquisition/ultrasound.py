@@ -471,7 +471,14 @@ class UltrasoundSimulator:
         # One 2-channel pass per pulse component: (re, im) * h_re and (re, im) * h_im.
         by_re = cv2.sepFilter2D(rf, -1, self.lateral, self.axial_re, borderType=border)
         by_im = cv2.sepFilter2D(rf, -1, self.lateral, self.axial_im, borderType=border)
-        magnitude = cv2.magnitude(by_re[..., 0] - by_im[..., 1], by_im[..., 0] + by_re[..., 1])
+        # |analytic signal| by NumPy: cv2.magnitude's last bit depends on where its buffers lie in memory
+        # (~40 of 58 000 samples per frame differed between calls on the same input)
+        power = by_re[..., 0] - by_im[..., 1]
+        power *= power
+        imaginary = by_im[..., 0] + by_re[..., 1]
+        imaginary *= imaginary
+        power += imaginary
+        magnitude = np.sqrt(power, out=power)
         return cv2.resize(magnitude, (self.probe.columns, self.probe.rows), interpolation=cv2.INTER_AREA)
 
     def display(self, envelope: np.ndarray, rng: np.random.Generator) -> np.ndarray:

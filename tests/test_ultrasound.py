@@ -327,3 +327,26 @@ def test_params_validate_in_config():
     assert build(UltrasoundParams, {"gel_gap_m": 0.001}).gel_gap_m == 0.001
     with pytest.raises(ConfigError, match="dynamic_range_db"):
         build(UltrasoundParams, {"dynamic_range_db": 1.0})
+
+
+def test_envelope_is_the_same_wherever_its_buffers_lie(monkeypatch):
+    # a paper-phantom frame's reflectivity, enveloped again and again (the allocator handing out buffers at
+    # other addresses): equal to the bit (cv2.magnitude's last bit depended on where its buffers lay, so
+    # runs of one scan differed; ~0.1 % of the samples moved between calls)
+    from pipeline.config import PHANTOM_CONFIG, load_config
+    from tests.planned_phantom import planned_phantom
+
+    phantom = planned_phantom(load_config(PHANTOM_CONFIG))
+    sim = UltrasoundSimulator(phantom.tissue, PROBE)
+    captured = []
+    envelope = sim.envelope
+    monkeypatch.setattr(sim, "envelope", lambda rf: captured.append(rf.copy()) or envelope(rf))
+    pose = phantom.plan.base_T_probe[len(phantom.plan) // 2].copy()
+    pose[:3, 3] += 0.001 * pose[:3, 2]   # pressed 1 mm in
+    sim.frame(phantom.true_base_T_phantom, pose, np.random.default_rng(0))
+    monkeypatch.undo()
+    first = sim.envelope(captured[0])
+    held = []
+    for size in range(1, 60, 3):
+        held.append(np.empty(size * 1000, np.float32))
+        assert np.array_equal(sim.envelope(captured[0].copy()), first)
