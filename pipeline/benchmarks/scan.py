@@ -10,7 +10,9 @@ frame and control row appended to a ``scan.h5`` (flushed per frame) in a tempora
 ``realtime_factor`` is simulated seconds over wall-clock seconds (median over the runs; the phases
 approach, descend, settle, scan, lift, retract and the final hold included); ``realtime_factor_cpu``
 the same over the process's CPU time, which other jobs on a shared machine disturb less.
-``breakdown_ms_per_sim_s`` splits the wall time per simulated second (of the fastest run) into
+``breakdown_ms_per_sim_s`` splits the wall time per simulated second (of the fastest run), and
+``breakdown_cpu_ms_per_sim_s`` the main thread's CPU time (``time.thread_time``, median over the runs per
+part; what a shared machine disturbs least), into
 
 - ``physics``: MuJoCo stepping behind the FRI-like interface with the probe-tissue contact wrench every
   physics step (one compiled loop per control period, :func:`acquisition.contact.step_with_contact`),
@@ -50,18 +52,20 @@ START_Y_M = -0.095   # the path starts where the paper phantom's tilting section
 
 
 class _Timed:
-    """Wraps a callable and adds its wall time to ``self.seconds``."""
+    """Wraps a callable and adds its wall time to ``self.seconds``, its thread CPU time to ``self.cpu_seconds``."""
 
     def __init__(self, fn):
         self.fn = fn
         self.seconds = 0.0
+        self.cpu_seconds = 0.0
 
     def __call__(self, *args, **kwargs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             return self.fn(*args, **kwargs)
         finally:
             self.seconds += time.perf_counter() - t0
+            self.cpu_seconds += time.thread_time() - c0
 
 
 def _setup(length_m: float, reference_confidence: bool):
@@ -98,21 +102,29 @@ def _one_run(length_m: float, reference_confidence: bool = False) -> dict:
             writer = open_scan_file(Path(tmp) / "scan.h5", truth, {}, overwrite=True)
             timers["frames"], timers["rows"] = _Timed(writer.append_frame), _Timed(writer.append_control_rows)
             writer.append_frame, writer.append_control_rows = timers["frames"], timers["rows"]
-            cpu0, t0 = time.process_time(), time.perf_counter()
+            cpu0, thread0, t0 = time.process_time(), time.thread_time(), time.perf_counter()
             result = scan_to_file(loop, writer)
             wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+            thread_cpu = time.thread_time() - thread0
     finally:
         acquisition.scan_loop.servo_features = timers["features"].fn
-    s = {k: v.seconds for k, v in timers.items()}
-    seconds = {"physics": s["command"] - s["contact"], "contact": s["contact"], "saip": s["saip"],
-               "ultrasound": s["frame"] + s["gap"], "confidence": s["confidence"],
-               "servo": s["servo_step"] + s["features"], "storage": s["frames"] + s["rows"]}
-    seconds["other"] = wall - sum(seconds.values())
     sim = result.duration_s
+    seconds = _parts({k: v.seconds for k, v in timers.items()}, wall)
+    cpu_seconds = _parts({k: v.cpu_seconds for k, v in timers.items()}, thread_cpu)
     return {"simulated_s": round(sim, 3), "wall_s": round(wall, 3), "realtime_factor": sim / wall,
             "realtime_factor_cpu": sim / cpu, "frames": result.n_frames, "stop_reason": result.stop_reason,
             "breakdown_ms_per_sim_s": {k: round(v / sim * 1e3, 2) for k, v in seconds.items()},
+            "breakdown_cpu_ms_per_sim_s": {k: round(v / sim * 1e3, 2) for k, v in cpu_seconds.items()},
             "storage_ms_per_frame": round(seconds["storage"] / max(1, result.n_frames) * 1e3, 3)}
+
+
+def _parts(s: dict, total: float) -> dict:
+    """The timers' seconds ``s`` grouped into the breakdown's parts; 'other' is the rest of ``total``."""
+    parts = {"physics": s["command"] - s["contact"], "contact": s["contact"], "saip": s["saip"],
+             "ultrasound": s["frame"] + s["gap"], "confidence": s["confidence"],
+             "servo": s["servo_step"] + s["features"], "storage": s["frames"] + s["rows"]}
+    parts["other"] = total - sum(parts.values())
+    return parts
 
 
 def run(repeat: int | None = None, quick: bool = False) -> dict:
@@ -140,6 +152,8 @@ def run(repeat: int | None = None, quick: bool = False) -> dict:
         "simulated_s": runs[0]["simulated_s"],
         "frames": runs[0]["frames"],
         "breakdown_ms_per_sim_s": best["breakdown_ms_per_sim_s"],
+        "breakdown_cpu_ms_per_sim_s": {k: round(statistics.median(r["breakdown_cpu_ms_per_sim_s"][k] for r in runs), 2)
+                                       for k in best["breakdown_cpu_ms_per_sim_s"]},
         "storage_ms_per_frame": best["storage_ms_per_frame"],
         "baseline": "same loop, confidence maps by MONAI UltrasoundConfidenceMap (scipy spsolve per frame)",
         "baseline_realtime_factor": round(baseline["realtime_factor"], 3),
