@@ -32,10 +32,13 @@ from pipeline import se3, store
 
 KIND, VERSION = "scan", 1
 REQUIRED_FRAME_FIELDS = ("image", "base_T_probe", "time")
-# Chunks hold up to this many bytes (at most 256 rows, at least one). Images and confidence maps are stored
-# raw: gzip level 1 made a 145 x 100 image 7.9 kB instead of 14.5 kB for 0.15 ms per frame, a sixth of the
-# writing, and the raw float32 confidence maps (58 kB per frame) are most of the file anyway.
-CHUNK_BYTES = 1 << 16
+# Chunks hold up to this many bytes (at most 256 rows, at least one): every append rewrites its chunk, so
+# small chunks keep the per-frame writing small (in the scan loop, where the cache is cold, 4 kB against
+# 64 kB chunks: 13.1 -> 10.3 ms per simulated second; read_scan of 801 frames 45 -> 50 ms). Images and
+# confidence maps are stored raw: gzip level 1 made a 145 x 100 image 7.9 kB instead of 14.5 kB for 0.15 ms
+# per frame, a sixth of the writing, and the raw float32 confidence maps (58 kB per frame) are most of the
+# file anyway.
+CHUNK_BYTES = 1 << 12
 # Control rows are written in blocks of at least this many (1 s at the 200 Hz control rate), when a
 # frame is appended; a killed writer loses at most these rows after the frames it wrote.
 CONTROL_BLOCK_ROWS = 200
