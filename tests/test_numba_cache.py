@@ -1,0 +1,42 @@
+"""numba's cache folder is keyed by the project's source: changed code never runs stale kernels."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from pipeline import numba_cache
+
+
+def test_the_digest_follows_every_source_file(tmp_path):
+    for package in numba_cache.PACKAGES:
+        (tmp_path / package).mkdir()
+        (tmp_path / package / "a.py").write_text("x = 1\n")
+    before = numba_cache.source_digest(tmp_path)
+    assert numba_cache.source_digest(tmp_path) == before
+    (tmp_path / "registration" / "a.py").write_text("x = 2\n")
+    changed = numba_cache.source_digest(tmp_path)
+    shutil.move(tmp_path / "registration" / "a.py", tmp_path / "registration" / "b.py")
+    assert len({before, changed, numba_cache.source_digest(tmp_path)}) == 3   # contents and names count
+
+
+def test_numba_compiles_into_the_folder_of_this_source(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["XDG_CACHE_HOME"] = str(tmp_path)
+    code = ("from pipeline import numba_cache; folder = numba_cache.configure()\n"
+            "import numba\n"
+            "from acquisition.confidence import confidence_map\n"
+            "import numpy as np; confidence_map(np.arange(60.0).reshape(6, 10))\n"
+            "print(folder, numba.config.CACHE_DIR)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=numba_cache.ROOT, capture_output=True,
+                         text=True, check=True).stdout.split()
+    expected = tmp_path / "rbus" / "numba" / numba_cache.source_digest()
+    assert Path(out[0]) == expected and Path(out[1]) == expected
+    assert any(expected.rglob("*.nbi"))                    # the kernels were cached there
+    env["NUMBA_CACHE_DIR"] = str(tmp_path / "mine")
+    out = subprocess.run([sys.executable, "-c", "from pipeline import numba_cache; print(numba_cache.configure())"],
+                         env=env, cwd=numba_cache.ROOT, capture_output=True, text=True, check=True).stdout
+    assert Path(out.strip()) == tmp_path / "mine"        # the user's own setting wins
