@@ -2,7 +2,7 @@
 
 Each :class:`Stage` names its output files, the upstream files it reads and the config sections it
 depends on. After a stage finishes, ``DIR/.rbus/<stage>.json`` records a content hash of those inputs
-(config sections + upstream file contents) and of its outputs. A later run redoes a stage only when that
+(the code's version, config sections + upstream file contents) and of its outputs. A later run redoes a stage only when that
 hash differs, an output is missing or changed, or ``force`` is set; an interrupted run therefore resumes
 from the last finished stage, and a half-written output (no manifest) is never taken as finished.
 """
@@ -20,6 +20,7 @@ from typing import Callable
 from pipeline.config import RunConfig
 from pipeline.params import to_dict
 from pipeline.progress import say
+from pipeline.source_version import this_source
 
 MANIFEST_DIR = ".rbus"
 
@@ -45,9 +46,10 @@ def file_digest(path: Path) -> str:
 
 
 def input_digest(stage: Stage, config: RunConfig, out_dir: Path) -> str:
-    """Hash of what a stage's result depends on: its config sections (and seed) and its input files."""
+    """Hash of what a stage's result depends on: the code (:mod:`pipeline.source_version`), its config
+    sections (and seed) and its input files."""
     cfg = to_dict(config)
-    h = hashlib.sha256()
+    h = hashlib.sha256(this_source().encode())
     h.update(json.dumps({"seed": cfg.get("seed"), **{s: cfg.get(s) for s in stage.sections}},
                         sort_keys=True).encode())
     for name in stage.inputs:

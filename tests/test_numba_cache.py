@@ -8,19 +8,19 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pipeline import numba_cache
+from pipeline import numba_cache, source_version
 
 
 def test_the_digest_follows_every_source_file(tmp_path):
-    for package in numba_cache.PACKAGES:
+    for package in source_version.PACKAGES:
         (tmp_path / package).mkdir()
         (tmp_path / package / "a.py").write_text("x = 1\n")
-    before = numba_cache.source_digest(tmp_path)
-    assert numba_cache.source_digest(tmp_path) == before
+    before = source_version.source_digest(tmp_path)
+    assert source_version.source_digest(tmp_path) == before
     (tmp_path / "registration" / "a.py").write_text("x = 2\n")
-    changed = numba_cache.source_digest(tmp_path)
+    changed = source_version.source_digest(tmp_path)
     shutil.move(tmp_path / "registration" / "a.py", tmp_path / "registration" / "b.py")
-    assert len({before, changed, numba_cache.source_digest(tmp_path)}) == 3   # contents and names count
+    assert len({before, changed, source_version.source_digest(tmp_path)}) == 3   # contents and names count
 
 
 def test_numba_compiles_into_the_folder_of_this_source(tmp_path):
@@ -31,12 +31,12 @@ def test_numba_compiles_into_the_folder_of_this_source(tmp_path):
             "from acquisition.confidence import confidence_map\n"
             "import numpy as np; confidence_map(np.arange(60.0).reshape(6, 10))\n"
             "print(folder, numba.config.CACHE_DIR)")
-    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=numba_cache.ROOT, capture_output=True,
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=source_version.ROOT, capture_output=True,
                          text=True, check=True).stdout.split()
-    expected = tmp_path / "rbus" / "numba" / numba_cache.source_digest()
+    expected = tmp_path / "rbus" / "numba" / source_version.this_source()
     assert Path(out[0]) == expected and Path(out[1]) == expected
     assert any(expected.rglob("*.nbi"))                    # the kernels were cached there
     env["NUMBA_CACHE_DIR"] = str(tmp_path / "mine")
     out = subprocess.run([sys.executable, "-c", "from pipeline import numba_cache; print(numba_cache.configure())"],
-                         env=env, cwd=numba_cache.ROOT, capture_output=True, text=True, check=True).stdout
+                         env=env, cwd=source_version.ROOT, capture_output=True, text=True, check=True).stdout
     assert Path(out.strip()) == tmp_path / "mine"        # the user's own setting wins

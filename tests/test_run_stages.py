@@ -52,3 +52,11 @@ def test_missing_upstream_file_is_named(tmp_path):
     stage = Stage("second", lambda c, d: None, outputs=("b.txt",), inputs=("a.txt",))
     with pytest.raises(FileNotFoundError, match="second needs a.txt"):
         run_stages([stage], RunConfig(), tmp_path)
+
+
+def test_other_code_redoes_every_stage(tmp_path, monkeypatch):
+    calls = []
+    assert run_stages(_stages(calls), RunConfig(), tmp_path) == ["first", "second"]
+    assert run_stages(_stages(calls), RunConfig(), tmp_path) == []
+    monkeypatch.setattr("pipeline.run.this_source", lambda: "another version")   # e.g. after a pull
+    assert run_stages(_stages(calls), RunConfig(), tmp_path) == ["first", "second"]
