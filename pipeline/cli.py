@@ -19,8 +19,6 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline import numba_cache
-
 COMMANDS_PACKAGE = "pipeline.commands"
 ONE_CORE_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS",
                 "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
@@ -92,7 +90,6 @@ def main(argv: list[str] | None = None) -> int:
     # before NumPy / numba / OpenMP start their thread pools: benchmarks on one core, BLAS single-threaded
     for var in BLAS_ENV:
         os.environ.setdefault(var, "1")
-    numba_cache.configure()
     if selected == "bench":
         for var in ONE_CORE_ENV:
             os.environ[var] = "1"

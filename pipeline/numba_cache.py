@@ -4,21 +4,27 @@ numba's own cache (``cache=True``, next to each module) is keyed by the module's
 calls a kernel of another module keeps the callee it was compiled with after that module changes, so a
 checkout of newer code could run stale machine code (seen here: different scans after a pull). Keying
 the cache folder by the digest of every source file of the project (:mod:`pipeline.source_version`)
-rules that out; a new version compiles once. The folder is ``$XDG_CACHE_HOME/rbus/numba/<digest>`` (``~/.cache`` by default); a user's own
-``NUMBA_CACHE_DIR`` wins.
+rules that out; a new version compiles once. The folder is ``$XDG_CACHE_HOME/rbus/numba/<digest>``
+(``~/.cache`` by default); a user's own ``NUMBA_CACHE_DIR`` wins. Importing :mod:`pipeline` sets it, and
+the packages with kernels (acquisition, reconstruction) import pipeline first, so every entry point (the
+CLI, the tests, a user's script) compiles into the folder of the code it runs.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 from pipeline.source_version import this_source
 
 
 def configure() -> Path:
-    """Set ``NUMBA_CACHE_DIR`` (before numba is imported) unless the user has; returns the folder."""
+    """Set ``NUMBA_CACHE_DIR`` unless the user has (re-reading numba's config if numba is already
+    loaded, so kernels compiled from now on use it); returns the folder."""
     if "NUMBA_CACHE_DIR" not in os.environ:
         base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
         os.environ["NUMBA_CACHE_DIR"] = str(base / "rbus" / "numba" / this_source())
+        if "numba" in sys.modules:
+            sys.modules["numba"].core.config.reload_config()
     return Path(os.environ["NUMBA_CACHE_DIR"])

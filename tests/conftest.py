@@ -6,9 +6,6 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import numba_cache
-
-numba_cache.configure()   # before any test module imports numba: kernels compiled for this source only
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 

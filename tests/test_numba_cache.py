@@ -26,16 +26,18 @@ def test_the_digest_follows_every_source_file(tmp_path):
 def test_numba_compiles_into_the_folder_of_this_source(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env["XDG_CACHE_HOME"] = str(tmp_path)
-    code = ("from pipeline import numba_cache; folder = numba_cache.configure()\n"
-            "import numba\n"
-            "from acquisition.confidence import confidence_map\n"
-            "import numpy as np; confidence_map(np.arange(60.0).reshape(6, 10))\n"
-            "print(folder, numba.config.CACHE_DIR)")
-    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=source_version.ROOT, capture_output=True,
-                         text=True, check=True).stdout.split()
     expected = tmp_path / "rbus" / "numba" / source_version.this_source()
-    assert Path(out[0]) == expected and Path(out[1]) == expected
-    assert any(expected.rglob("*.nbi"))                    # the kernels were cached there
+    # importing a package with kernels is enough, even after the user's script loaded numba itself
+    for first in ("", "import numba\n"):
+        code = (first + "import numpy as np\n"
+                "from acquisition.confidence import confidence_map\n"
+                "confidence_map(np.arange(60.0).reshape(6, 10))\n"
+                "import numba; print(numba.config.CACHE_DIR)")
+        out = subprocess.run([sys.executable, "-c", code], env=env, cwd=source_version.ROOT, capture_output=True,
+                             text=True, check=True).stdout
+        assert Path(out.strip()) == expected
+        assert any(expected.rglob("*.nbi"))                # the kernels were cached there
+        shutil.rmtree(expected)
     env["NUMBA_CACHE_DIR"] = str(tmp_path / "mine")
     out = subprocess.run([sys.executable, "-c", "from pipeline import numba_cache; print(numba_cache.configure())"],
                          env=env, cwd=source_version.ROOT, capture_output=True, text=True, check=True).stdout
