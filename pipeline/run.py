@@ -2,9 +2,10 @@
 
 Each :class:`Stage` names its output files, the upstream files it reads and the config sections it
 depends on. After a stage finishes, ``DIR/.rbus/<stage>.json`` records a content hash of those inputs
-(the code's version, config sections + upstream file contents) and of its outputs. A later run redoes a stage only when that
-hash differs, an output is missing or changed, or ``force`` is set; an interrupted run therefore resumes
-from the last finished stage, and a half-written output (no manifest) is never taken as finished.
+(the code's version, config sections + upstream file contents) and of its outputs. A later run redoes a
+stage only when that hash differs, an output is missing or changed, or ``force`` is set; an interrupted
+run therefore resumes from the last finished stage, and a half-written output (no manifest) is never
+taken as finished.
 """
 
 from __future__ import annotations

@@ -135,8 +135,7 @@ def probe_jitter_m(times_s: np.ndarray, positions_m: np.ndarray, window_s: float
     over ``window_s`` (an odd number of samples, at least 3): the shaking about the path's own course, m.
     The N' samples whose window lies inside the path; empty when the path is shorter than a window."""
     period = float(np.median(np.diff(times_s))) if len(times_s) > 1 else window_s
-    k = 2 * int(round(window_s / period / 2.0)) + 1 if period > 0 else 3
-    k = max(k, 3)
+    k = 2 * max(int(round(window_s / period / 2.0)), 1) + 1 if period > 0 else 3
     if len(positions_m) <= k:
         return np.zeros((0, 3))
     cumulative = np.vstack([np.zeros(3), np.cumsum(positions_m, axis=0)])
@@ -147,9 +146,9 @@ def probe_jitter_m(times_s: np.ndarray, positions_m: np.ndarray, window_s: float
 def _probe_jitter(scan: Scan, in_scan: np.ndarray) -> dict:
     """RMS probe jitter (:func:`probe_jitter_m`) over the passes (runs of SCAN frames), mm, from the true
     pose where the scan has it (simulation), else the tracked one (which adds the tracking noise)."""
-    truth = scan.ground_truth.get("base_T_probe")
-    source, poses = ("true pose", truth) if truth is not None and len(truth) == scan.n_frames else \
-        ("tracked pose", scan.frames.get("base_T_probe"))
+    source, poses = "true pose", scan.ground_truth.get("base_T_probe")
+    if poses is None or len(poses) != scan.n_frames:
+        source, poses = "tracked pose", scan.frames.get("base_T_probe")
     if poses is None or not in_scan.any():
         return {}
     index = np.flatnonzero(in_scan)
