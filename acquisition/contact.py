@@ -286,19 +286,40 @@ def _mj_body_velocity(typingctx, address, model, data, body, result):
     return types.void(types.uintp, types.uintp, types.uintp, types.intp, types.uintp), codegen
 
 
+# MuJoCo's warnings of a bad state (NaN, inf or |x| > 1e10 in qpos, qvel, qacc or ctrl): mj_step has then reset
+# the data to the model's initial state (for ctrl: zeroed it) and carried on, printing only to stdout.
+BAD_STATE_WARNINGS = np.array([int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                                mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADCTRL)])
+
+
+@numba.njit(cache=True)
+def new_bad_state_warning(counts, before):
+    """The bad-state warning (a :data:`BAD_STATE_WARNINGS` value) whose count in ``counts``
+    (``data.warning.number``) differs from ``before`` (its counts then, (len(BAD_STATE_WARNINGS),)), or -1."""
+    for i in range(BAD_STATE_WARNINGS.shape[0]):
+        if counts[BAD_STATE_WARNINGS[i]] != before[i]:
+            return BAD_STATE_WARNINGS[i]
+    return -1
+
+
 @numba.njit(cache=True)
 def _step_with_contact(mj_step, mj_object_velocity, model, data, steps, body, xmat, xpos, xfrc_applied, velocity,
-                       base_R_phantom, base_p_phantom, buffers):
-    """The loop of :func:`step_with_contact`; MuJoCo's xmat, xpos and xfrc_applied as numpy views."""
+                       base_R_phantom, base_p_phantom, buffers, warning_counts):
+    """The loop of :func:`step_with_contact`; MuJoCo's xmat, xpos, xfrc_applied and warning counts as numpy
+    views. Returns the steps made and the bad-state warning the last one raised (-1: none)."""
     R = xmat[body].reshape((3, 3))
     p = xpos[body]
+    before = warning_counts[BAD_STATE_WARNINGS]
     for k in range(steps):
         _mj_body_velocity(mj_object_velocity, model, data, body, velocity.ctypes.data)
         if not contact_wrench(buffers, R, p, velocity[:3], velocity[3:], base_R_phantom, base_p_phantom):
-            return k
+            return k, -1
         xfrc_applied[body] = buffers.wrench
         _mj_step(mj_step, model, data)
-    return steps
+        warning = new_bad_state_warning(warning_counts, before)
+        if warning >= 0:
+            return k + 1, warning
+    return steps, -1
 
 
 def step_with_contact(model: mujoco.MjModel, data: mujoco.MjData, steps: int, body: int, velocity: np.ndarray,
@@ -307,9 +328,38 @@ def step_with_contact(model: mujoco.MjModel, data: mujoco.MjData, steps: int, bo
     origin (its centre of mass, so ``xfrc_applied`` is the wrench there); ``velocity`` a (6,) buffer for
     the probe's (w, v), the tissue at (base_R_phantom (3, 3), base_p_phantom (3,)), C-contiguous float64.
     Returns the number of steps made: fewer than ``steps`` when the contact needs a nearest-point query
-    (:meth:`TissueContact.requery`) before the next one."""
-    return _step_with_contact(_MJ_STEP, _MJ_OBJECT_VELOCITY, model._address, data._address, steps, body, data.xmat,
-                              data.xpos, data.xfrc_applied, velocity, base_R_phantom, base_p_phantom, buffers)
+    (:meth:`TissueContact.requery`) before the next one. Raises :class:`SimulationUnstableError` right
+    after a step in which MuJoCo met a bad state (:data:`BAD_STATE_WARNINGS`).
+
+    A MuJoCo *error* (``mju_error``, e.g. its arena overflowing) inside the loop is no Python exception:
+    the Python bindings catch one only around their own calls, so here MuJoCo's default handler prints it
+    and ends the process (exit status 1; frames written so far stay readable). The scene's mj_step does not
+    raise one: its contacts are off, so with every joint at a limit it uses 7 kB of its 13.6 MB arena."""
+    start_s = data.time
+    made, warning = _step_with_contact(_MJ_STEP, _MJ_OBJECT_VELOCITY, model._address, data._address, steps, body,
+                                       data.xmat, data.xpos, data.xfrc_applied, velocity, base_R_phantom,
+                                       base_p_phantom, buffers, data.warning.number)
+    if warning >= 0:
+        raise SimulationUnstableError.of(data, warning, start_s + (made - 1) * model.opt.timestep)
+    return made
+
+
+class SimulationUnstableError(ValueError):
+    """MuJoCo met NaN, inf or a huge value (|x| > 1e10) in the robot's state or commanded torques and reset the
+    simulation (or zeroed the torque): what it computes next is no longer the robot."""
+
+    @classmethod
+    def of(cls, data: mujoco.MjData, warning: int, time_s: float) -> "SimulationUnstableError":
+        """The error for the bad-state ``warning`` (a :data:`BAD_STATE_WARNINGS` value) MuJoCo issued in the
+        physics step that began at ``time_s`` (s)."""
+        quantity = mujoco.mjtWarning(warning).name.removeprefix("mjWARN_BAD").lower()
+        joint = f"A{int(data.warning[warning].lastinfo) + 1}"
+        effect = (f"MuJoCo zeroed the torque of joint {joint}" if quantity == "ctrl" else
+                  "MuJoCo reset the simulation to the model's initial pose")
+        return cls(f"physics unstable at t = {time_s:.3f} s: NaN, inf or |x| > 1e10 in {quantity} of joint {joint}; "
+                   f"{effect}, so the scan stops there. Check that the commanded torques are finite; a contact "
+                   f"too stiff for the physics step diverges: lower scene.physics_dt_s, contact.elastic_modulus_pa "
+                   f"or contact.hunt_crossley_alpha_s_per_m")
 
 
 class TissueContact:

@@ -12,7 +12,9 @@ joint-space image of that wrench; its simulated force/torque sensor at the flang
 
 With contact, one period's physics steps run in one compiled loop
 (:func:`acquisition.contact.step_with_contact`), which leaves it only when the contact wants a
-nearest-point query.
+nearest-point query. A physics step on a bad state (NaN, inf or a huge value: MuJoCo then silently resets
+the simulation, or zeroes a bad torque) ends :meth:`MujocoRobot.command` with
+:class:`acquisition.contact.SimulationUnstableError`, with or without contact.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
-from acquisition.contact import ContactState, TissueContact, flange_wrench, step_with_contact
+from acquisition.contact import (BAD_STATE_WARNINGS, ContactState, SimulationUnstableError, TissueContact,
+                                 flange_wrench, new_bad_state_warning, step_with_contact)
 from acquisition.scene import Scene
 
 
@@ -104,8 +107,12 @@ class MujocoRobot:
         d.ctrl[:] = tau
         contact = self.contact_model
         if contact is None:
-            for _ in range(self.steps_per_period):
+            start_s, before = d.time, d.warning.number[BAD_STATE_WARNINGS]
+            for k in range(self.steps_per_period):
                 mujoco.mj_step(m, d)
+                warning = new_bad_state_warning(d.warning.number, before)
+                if warning >= 0:
+                    raise SimulationUnstableError.of(d, warning, start_s + k * m.opt.timestep)
             return
         body = scene.probe_body
         base_R_phantom = np.ascontiguousarray(scene.base_T_phantom[:3, :3])

@@ -16,6 +16,7 @@ import numpy as np
 import rerun as rr
 
 from acquisition.confidence import ConfidenceMapper
+from acquisition.contact import SimulationUnstableError
 from acquisition.faults import FaultSchedule
 from acquisition.image_source import ImageSource
 from acquisition.placement import true_base_T_phantom
@@ -98,7 +99,8 @@ def open_scan_file(path: str | Path, base_T_phantom: np.ndarray, attrs: dict, ov
 def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStream | None = None) -> ScanResult:
     """Run ``loop``, appending every frame (flushed) and the control log to ``writer`` (and logging to
     ``rec``); closes the writer, marking the scan complete. Control rows go to the writer in blocks, one
-    per frame."""
+    per frame. If the physics becomes unstable (:class:`acquisition.contact.SimulationUnstableError`), the
+    file is closed unfinished with its message as ``stop_reason`` and the error raised."""
     pending: list[dict] = []
     last_logged = [-np.inf]
 
@@ -125,7 +127,12 @@ def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStre
             executed_times.append(float(frame["time"]))
 
     with writer:
-        result = loop.run(on_frame=on_frame, on_control=on_control)
+        try:
+            result = loop.run(on_frame=on_frame, on_control=on_control)
+        except SimulationUnstableError as exc:   # left unfinished, with every frame and control row so far
+            write_pending()
+            writer.set_attrs({"stop_reason": str(exc)})
+            raise
         write_pending()
         writer.set_attrs({"stop_reason": result.stop_reason, **closest_bed_attrs(result)})
     if rec is not None:
