@@ -295,10 +295,10 @@ BAD_STATE_WARNINGS = np.array([int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS
 @numba.njit(cache=True)
 def new_bad_state_warning(counts, before):
     """The bad-state warning (a :data:`BAD_STATE_WARNINGS` value) whose count in ``counts``
-    (``data.warning.number``) differs from ``before`` (its counts then, (len(BAD_STATE_WARNINGS),)), or -1."""
-    for i in range(BAD_STATE_WARNINGS.shape[0]):
-        if counts[BAD_STATE_WARNINGS[i]] != before[i]:
-            return BAD_STATE_WARNINGS[i]
+    (``data.warning.number``) differs from ``before`` (a copy of it from earlier), or -1."""
+    for warning in BAD_STATE_WARNINGS:
+        if counts[warning] != before[warning]:
+            return warning
     return -1
 
 
@@ -309,7 +309,7 @@ def _step_with_contact(mj_step, mj_object_velocity, model, data, steps, body, xm
     views. Returns the steps made and the bad-state warning the last one raised (-1: none)."""
     R = xmat[body].reshape((3, 3))
     p = xpos[body]
-    before = warning_counts[BAD_STATE_WARNINGS]
+    before = warning_counts.copy()
     for k in range(steps):
         _mj_body_velocity(mj_object_velocity, model, data, body, velocity.ctypes.data)
         if not contact_wrench(buffers, R, p, velocity[:3], velocity[3:], base_R_phantom, base_p_phantom):

@@ -25,8 +25,8 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
-from acquisition.contact import (BAD_STATE_WARNINGS, ContactState, SimulationUnstableError, TissueContact,
-                                 flange_wrench, new_bad_state_warning, step_with_contact)
+from acquisition.contact import (ContactState, SimulationUnstableError, TissueContact, flange_wrench,
+                                 new_bad_state_warning, step_with_contact)
 from acquisition.scene import Scene
 
 
@@ -107,7 +107,7 @@ class MujocoRobot:
         d.ctrl[:] = tau
         contact = self.contact_model
         if contact is None:
-            start_s, before = d.time, d.warning.number[BAD_STATE_WARNINGS]
+            start_s, before = d.time, d.warning.number.copy()
             for k in range(self.steps_per_period):
                 mujoco.mj_step(m, d)
                 warning = new_bad_state_warning(d.warning.number, before)
