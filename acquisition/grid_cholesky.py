@@ -8,25 +8,26 @@ a line is a separator of an 8-connected grid) and computes the multifrontal stru
 node of the dissection tree its front (the node's own unknowns, then the ring of grid points around
 its rectangle, which belong to ancestor separators), where each matrix entry lands in which front, and
 every piece of the extend-adds (a run of consecutive rows of one column of a child's update matrix and
-where it lands in its parent's front). A numeric factorisation then only fills fronts and calls
-LAPACK/BLAS on them (``dpotrf``, ``dtrsm``, then ``dgemm`` or ``dsyrk`` for the update matrix, from
-SciPy's Cython bindings, called from numba; even on fronts of 20-40 unknowns they beat plain numba
-loops 2-5x).
+where it lands in its parent's front). A numeric factorisation then only fills fronts and runs two
+dense steps on each: the Cholesky factor of the front's own columns, a numba kernel (right-looking,
+two columns at a time), and the update matrix, by BLAS ``dgemm`` or ``dsyrk`` (SciPy's Cython
+bindings, called from numba).
 
 The right-hand side rides along as one extra row at the bottom of every front (the Cholesky factor of
-[[A, b], [b^T, *]] ends in the row (L^-1 b)^T): the forward substitution is done by the same BLAS calls
+[[A, b], [b^T, *]] ends in the row (L^-1 b)^T): the forward substitution is done by the same kernels
 and extend-adds as the factorisation, and only the backward substitution runs separately, over the
 stored factor columns.
 
 Cost on the confidence maps' 143 x 100 grid (1695 fronts, 32 Mflop per factorisation with the rhs
-row; thread CPU on one AVX-512 core, OpenBLAS 0.3.30): ~4.0 ms to factor, 0.37 ms backward. The BLAS
-calls take ~3.3 ms of the factorisation: the 60 largest fronts (20 Mflop) ~1 ms at ~20 Gflop/s (dtrsm
-the slowest of the three), the other ~1600 fronts (12 Mflop) the rest, mostly the fixed 0.2-0.4 us
-cost of each call. Zeroing, assembly and extend-adds (~96 000 pieces of 8 values on average) take
-~0.7 ms. Measured and not kept: merging small fronts into their parents (fewer calls, more flops: no
-faster up to 2.5x fewer fronts), dissections chosen by a flop/front-count cost model (up to 8 % fewer
-flops, no faster), dtrtri + dtrmm or an explicit inverse + dgemm instead of dtrsm (5-8 % slower),
-numba kernels for the small fronts, also side by side across 64 leaves (slower than BLAS).
+row; thread CPU on one AVX-512 core, OpenBLAS 0.3.30): ~3.0 ms to factor, 0.37 ms backward. Zeroing,
+assembly and the extend-adds (~96 000 pieces of 8 values on average) take ~0.6 ms of it, the update
+matrices ~1.7 ms (most of the ~1700 dgemm/dsyrk calls are small, where each costs a fixed 0.2-0.4 us).
+The numba kernel for the own columns replaced LAPACK ``dpotrf`` + BLAS ``dtrsm`` (0.83x the time of
+a whole solve; ``dtrsm`` was slow on the large fronts and each small call paid the fixed cost).
+Measured and not kept: numba kernels for the update matrices (1.5x slower than dgemm), updating by
+four columns at a time or left-looking (slower: LLVM has more slices of one buffer to prove apart
+before it vectorises), merging small fronts into their parents (more flops for fewer fronts),
+dissections chosen by a flop/front-count cost model (up to 8 % fewer flops, no faster).
 """
 
 from __future__ import annotations
@@ -50,17 +51,15 @@ _NJIT = dict(cache=True, nogil=True, boundscheck=False, fastmath=True)
 _INDEX = np.uint64
 
 
-def _lapack(module: str, name: str, n_args: int):
-    address = get_cython_function_address(f"scipy.linalg.cython_{module}", name)
+def _blas(name: str, n_args: int):
+    address = get_cython_function_address("scipy.linalg.cython_blas", name)
     return ctypes.CFUNCTYPE(None, *([ctypes.c_void_p] * n_args))(address)
 
 
 # Handed to the kernels as arguments (numba cannot cache code that holds ctypes pointers as globals).
-_DPOTRF = _lapack("lapack", "dpotrf", 5)
-_DTRSM = _lapack("blas", "dtrsm", 11)
-_DSYRK = _lapack("blas", "dsyrk", 10)
-_DGEMM = _lapack("blas", "dgemm", 13)
-_CHARS = np.frombuffer(b"LNTR", dtype=np.uint8).copy()  # the BLAS option letters, by pointer
+_DSYRK = _blas("dsyrk", 10)
+_DGEMM = _blas("dgemm", 13)
+_CHARS = np.frombuffer(b"LNT", dtype=np.uint8).copy()  # the BLAS option letters, by pointer
 
 
 class NotPositiveDefiniteError(ValueError):
@@ -140,8 +139,8 @@ class GridCholesky:
         self._work = np.zeros(int(factor_start[-1]) + max(peak, 1))
         self._local = np.zeros(int(sizes.max()))
         self._values = np.zeros(6 * n)
-        self._ints = np.zeros(4, np.int32)
-        self._doubles = np.zeros(3)
+        self._ints = np.zeros(3, np.int32)
+        self._doubles = np.zeros(2)
         self.flops = float(np.sum(own_sizes ** 3 / 3 + own_sizes ** 2 * updates + own_sizes * updates ** 2))
 
     def solve(self, diagonal: np.ndarray, conductances: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -162,7 +161,7 @@ class GridCholesky:
         self._values[5 * n:] = np.ravel(rhs)
         failed = _factor(self._work, self._values, self._entry_start, self._entry_dst, self._entry_src,
                          *self._pieces, self._sizes, self._own_sizes, self._factor_start, self._update_base,
-                         self._ints, self._doubles, _CHARS, _DPOTRF, _DTRSM, _DSYRK, _DGEMM)
+                         self._ints, self._doubles, _CHARS, _DSYRK, _DGEMM)
         if failed >= 0:
             raise NotPositiveDefiniteError(f"matrix is not positive definite (a pivot of dissection node "
                                            f"{failed} is <= 0); check the diagonal and conductances")
@@ -254,16 +253,16 @@ def _add_pieces(work, source, destination, length, first, last):
 
 @numba.njit(**_NJIT)
 def _factor(work, values, entry_start, entry_dst, entry_src, bounds, source, destination, length, sizes,
-            own_sizes, factor_start, update_base, ints, doubles, chars, dpotrf, dtrsm, dsyrk, dgemm):
+            own_sizes, factor_start, update_base, ints, doubles, chars, dsyrk, dgemm):
     """Multifrontal numeric factorisation over the nodes in postorder, the right-hand side's row
     included (so the forward substitution is done too); -1, or the node whose pivot failed.
 
-    A node's front is split in two: its first s columns are assembled in place in the factor storage,
-    its trailing block (the update matrix its parent adds) is written by dgemm or dsyrk, then the
-    children's contributions to it are added.
+    A node's front is split in two: its first s columns are assembled in place in the factor storage
+    and factored there (:func:`_factor_columns`), its trailing block (the update matrix its parent
+    adds) is written from them by dgemm or dsyrk, then the children's contributions to it are added.
     """
-    lower, no, transposed, right = chars[0:].ctypes, chars[1:].ctypes, chars[2:].ctypes, chars[3:].ctypes
-    doubles[0], doubles[1], doubles[2] = 1.0, -1.0, 0.0
+    lower, no, transposed = chars[0:].ctypes, chars[1:].ctypes, chars[2:].ctypes
+    doubles[0], doubles[1] = -1.0, 0.0
     for i in range(len(sizes)):
         f = sizes[i]
         s = own_sizes[i]
@@ -273,22 +272,60 @@ def _factor(work, values, entry_start, entry_dst, entry_src, bounds, source, des
         for e in range(entry_start[i], entry_start[i + 1]):
             work[entry_dst[e]] += values[entry_src[e]]
         _add_pieces(work, source, destination, length, bounds[2 * i], bounds[2 * i + 1])
-        ints[0], ints[1], ints[2], ints[3] = s, f, f - s, 0
-        dpotrf(lower, ints[0:].ctypes, columns.ctypes, ints[1:].ctypes, ints[3:].ctypes)
-        if ints[3] != 0:
+        if not _factor_columns(columns, s, f):
             return i
         below = columns[s:]
-        dtrsm(right, lower, transposed, no, ints[2:].ctypes, ints[0:].ctypes, doubles[0:].ctypes,
-              columns.ctypes, ints[1:].ctypes, below.ctypes, ints[1:].ctypes)
+        ints[0], ints[1], ints[2] = s, f, f - s
         if f - s <= GEMM_MAX_UPDATE:
-            dgemm(no, transposed, ints[2:].ctypes, ints[2:].ctypes, ints[0:].ctypes, doubles[1:].ctypes,
-                  below.ctypes, ints[1:].ctypes, below.ctypes, ints[1:].ctypes, doubles[2:].ctypes, update.ctypes,
+            dgemm(no, transposed, ints[2:].ctypes, ints[2:].ctypes, ints[0:].ctypes, doubles[0:].ctypes,
+                  below.ctypes, ints[1:].ctypes, below.ctypes, ints[1:].ctypes, doubles[1:].ctypes, update.ctypes,
                   ints[2:].ctypes)
         else:
-            dsyrk(lower, no, ints[2:].ctypes, ints[0:].ctypes, doubles[1:].ctypes, below.ctypes, ints[1:].ctypes,
-                  doubles[2:].ctypes, update.ctypes, ints[2:].ctypes)
+            dsyrk(lower, no, ints[2:].ctypes, ints[0:].ctypes, doubles[0:].ctypes, below.ctypes, ints[1:].ctypes,
+                  doubles[1:].ctypes, update.ctypes, ints[2:].ctypes)
         _add_pieces(work, source, destination, length, bounds[2 * i + 1], bounds[2 * i + 2])
     return -1
+
+
+@numba.njit(**_NJIT)
+def _factor_columns(columns, s, f):
+    """Cholesky-factor the first s columns of an f-row front in place (column-major, lower triangle):
+    [[A11], [A21]] -> [[L11], [L21]] with L11 L11^T = A11 and L21 = A21 L11^-T. Right-looking, two
+    columns at a time: each pair is finished, then subtracted from the later columns in one pass.
+    False if a pivot is not positive (or NaN)."""
+    for j in range(0, s, 2):
+        first = columns[j * f:(j + 1) * f]
+        if not _finish_column(first, j):
+            return False
+        if j + 1 == s:
+            break
+        second = columns[(j + 1) * f:(j + 2) * f]
+        l, dst, src = first[j + 1], second[j + 1:], first[j + 1:]
+        for r in range(len(dst)):
+            dst[r] -= l * src[r]
+        if not _finish_column(second, j + 1):
+            return False
+        for k in range(j + 2, s):
+            l0, l1 = first[k], second[k]
+            dst, src0, src1 = columns[k * f + k:(k + 1) * f], first[k:], second[k:]
+            for r in range(len(dst)):
+                dst[r] -= l0 * src0[r] + l1 * src1[r]
+    return True
+
+
+@numba.njit(**_NJIT)
+def _finish_column(column, j):
+    """Column j of the factor from its updated values: the pivot's square root, the rest divided by it."""
+    pivot = column[j]
+    if not pivot > 0.0:
+        return False
+    d = np.sqrt(pivot)
+    column[j] = d
+    below = column[j + 1:]
+    inverse = 1.0 / d
+    for r in range(len(below)):
+        below[r] *= inverse
+    return True
 
 
 @numba.njit(**_NJIT)

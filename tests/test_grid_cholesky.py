@@ -9,7 +9,8 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from acquisition.grid_cholesky import DIRECTIONS, GEMM_MAX_UPDATE, GridCholesky, NotPositiveDefiniteError
+from acquisition.grid_cholesky import (DIRECTIONS, GEMM_MAX_UPDATE, GridCholesky, NotPositiveDefiniteError,
+                                      _factor_columns)
 
 
 def sparse_matrix(diagonal: np.ndarray, conductances: np.ndarray) -> sp.csc_matrix:
@@ -57,6 +58,23 @@ def test_refactoring_the_same_layout_gives_each_matrix_its_own_solution():
         diagonal, conductances = laplacian_system(shape, rng)
         expected = sla.spsolve(sparse_matrix(diagonal, conductances), rhs.ravel()).reshape(shape)
         assert np.abs(cholesky.solve(diagonal, conductances, rhs) - expected).max() <= 1e-9 * np.abs(expected).max()
+
+
+@pytest.mark.parametrize("own, below", [(1, 0), (1, 3), (2, 1), (3, 4), (6, 9), (7, 2), (24, 31)])
+def test_front_columns_factor_like_numpy(own, below):
+    """The own-columns kernel (odd and even column counts: it takes two at a time) against NumPy: the
+    factor columns [L11; L21] of a random SPD front, L11 = chol(A11), L21 = A21 L11^-T."""
+    rng = np.random.default_rng(own * 100 + below)
+    f = own + below
+    m = rng.standard_normal((f, f))
+    front = m @ m.T + f * np.eye(f)
+    l11 = np.linalg.cholesky(front[:own, :own])
+    l21 = np.linalg.solve(l11, front[:own, own:]).T
+    columns = front[:, :own].T.ravel().copy()  # column-major, f rows per column
+    assert _factor_columns(columns, own, f)
+    factor = columns.reshape(own, f).T
+    np.testing.assert_allclose(np.tril(factor[:own]), l11, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(factor[own:], l21, rtol=1e-12, atol=1e-12)
 
 
 def test_large_grids_use_both_update_kernels():
