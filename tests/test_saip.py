@@ -263,3 +263,31 @@ def test_turning_at_the_reference_rate_limit_leaves_most_of_the_energy_budget_to
             kinetic = 0.5 * dq @ dyn.M @ dq
             assert kinetic < emax / 4
             assert kinetic * (0.95 / rate) ** 2 > emax or axis == 4
+
+
+@pytest.mark.parametrize("stiffness", [0.0, 10.0])
+def test_a_tank_holds_its_start_plus_the_damping_dissipated_minus_the_spring_work(model, stiffness):
+    """Eqs. 12-14 on one moving joint: A7 turns back at a constant rate omega from theta0 towards the desired
+    pose (only the rotational spring, Ko = k I: its torque on A7 is -k sin theta). Each period the tank books
+    the torque held in the last one: the damping's B7 omega^2 dt flows in, the spring's k sin(theta) omega dt
+    out; the joints that do not move exchange nothing."""
+    dt, omega, theta0, steps = 0.005, 0.5, 0.3, 121
+    params = SaipParams(translational_stiffness_n_per_m=(0.0, 0.0, 0.0),
+                        rotational_stiffness_nm_per_rad=(stiffness,) * 3, energy_limit=False, power_limit=False)
+    damping = params.joint_damping_nms_per_rad[6]
+    thetas = theta0 - omega * dt * np.arange(steps)
+    qs = np.tile(HOME_Q, (steps, 1))
+    qs[:, 6] += thetas
+    controller = SaipController(model, params)
+    controller.reset(qs[0])
+    for q in qs[1:]:
+        controller.step(q, HOME_POSE)
+    # booked: the torques of steps 1 .. steps-2 (the last one is held in a period not yet over)
+    dissipated = (steps - 2) * damping * omega ** 2 * dt
+    injected = stiffness * omega * dt * np.sum(np.sin(thetas[1:-1]))
+    tank = controller.tank_energy
+    assert tank[6] == pytest.approx(params.tank_initial_energy_j + dissipated - injected, abs=1e-9)
+    assert np.all(tank[:6] == params.tank_initial_energy_j)
+    # the spring's work is the energy it released, k (1 - cos theta) between the ends, to O(omega dt)
+    released = stiffness * (np.cos(thetas[-2]) - np.cos(thetas[0]))
+    assert injected == pytest.approx(released, rel=0.02)
