@@ -69,7 +69,6 @@ class BedClearance:
 
     def __call__(self, q: np.ndarray) -> Clearance:
         """The closest approach at joint angles q (7,), rad."""
-        pin.computeDistances(self.model, self.data, self.geometry, self.geometry_data, np.asarray(q, float))
-        distances = [r.min_distance for r in self.geometry_data.distanceResults]
-        k = int(np.argmin(distances))
-        return Clearance(float(distances[k]), self._pair_link[k])
+        # pinocchio returns the index of the first pair at the smallest distance (np.argmin's choice)
+        k = pin.computeDistances(self.model, self.data, self.geometry, self.geometry_data, np.asarray(q, float))
+        return Clearance(float(self.geometry_data.distanceResults[k].min_distance), self._pair_link[k])

@@ -38,6 +38,7 @@ class FaultSchedule:
     def __init__(self, params: FaultParams, scan_start_s: float):
         self.params = params
         self.scan_start_s = scan_start_s
+        self._shift_on = bool(np.any(params.phantom_shift_m))
 
     def _within(self, t_s: float, start_s: float, duration_s: float) -> bool:
         u = t_s - self.scan_start_s - start_s
@@ -53,9 +54,12 @@ class FaultSchedule:
         p = self.params
         return self._within(t_s, p.tracking_dropout_start_s, p.tracking_dropout_duration_s)
 
+    def phantom_shifted(self, t_s: float) -> bool:
+        """The phantom has shifted by ``t_s`` (and stays shifted)."""
+        return self._shift_on and t_s - self.scan_start_s >= self.params.phantom_shift_at_s
+
     def phantom_offset(self, t_s: float) -> np.ndarray:
         """base-frame transform applied to the true phantom pose at ``t_s`` (identity before the shift)."""
-        p = self.params
-        if np.any(p.phantom_shift_m) and t_s - self.scan_start_s >= p.phantom_shift_at_s:
-            return se3.make(translation=p.phantom_shift_m)
+        if self.phantom_shifted(t_s):
+            return se3.make(translation=self.params.phantom_shift_m)
         return np.eye(4)

@@ -194,22 +194,26 @@ class ClosedLoopScan:
         self._lost_since = None
         self._measured_pose = None
         self._summary = {name: [] for name in ("s_m", "c_mean", "adj_z_m", "adj_theta_rad", "force_n",
-                                               "indentation_m", "contact", "lag_m", "lag_rad")}
+                                               "indentation_m", "contact")}
+        self._lag_poses = ([], [])   # true and commanded probe poses of the SCAN frames (lag_m, lag_rad at the end)
         n_frames = 0
         next_image = 0.0
         next_clearance = 0.0
         closest, closest_t = None, float("nan")
         phantom_now = self.base_T_phantom0
+        phantom_shifted = False
         k = 0          # index of the reference (its clock: ticks[k])
         waited = 0     # control periods the reference has waited for the robot
         self._held = False
         while k < len(ticks) and ticks[k] + waited * period <= limit + 1e-9:
             t = ticks[k] + waited * period
             phase = Phase(int(phases[k]))
-            shifted = self.faults.phantom_offset(t) @ self.base_T_phantom0
-            if not np.array_equal(shifted, phantom_now):
-                phantom_now = shifted
-                session.move_tissue(phantom_now)
+            if not phantom_shifted and self.faults.phantom_shifted(t):   # a step: checked until it happens
+                phantom_shifted = True
+                shifted = self.faults.phantom_offset(t) @ self.base_T_phantom0
+                if not np.array_equal(shifted, phantom_now):
+                    phantom_now = shifted
+                    session.move_tissue(phantom_now)
             if phase == Phase.APPROACH and k > 0 and phase < phases[k - 1]:
                 self.servo.reset()  # a new pass of a multi-pass scan starts from its own reference
             measurement = fri.read()
@@ -259,7 +263,7 @@ class ClosedLoopScan:
             else:
                 k += 1
         return ScanResult(stop_reason=self._stop_reason, n_frames=n_frames, duration_s=float(fri.time_s),
-                          summary={name: np.asarray(v, float) for name, v in self._summary.items()},
+                          summary=self._summary_arrays(),
                           closest_bed=closest, closest_bed_time_s=closest_t)
 
     def _postures(self, times_s, base_T_refs, q0) -> np.ndarray | None:
@@ -278,10 +282,15 @@ class ClosedLoopScan:
             s[name].append(float(frame[key]))
         pressed = frame["indentation_m"][frame["coupled"]]
         s["indentation_m"].append(float(np.mean(np.maximum(pressed, 0.0))) if len(pressed) else 0.0)
-        # how far the true probe trails the commanded pose (evaluation only): translation m, angle rad
-        lag_m, lag_rad = se3.distance(frame["ground_truth/base_T_probe"], frame["base_T_vs"])
-        s["lag_m"].append(lag_m)
-        s["lag_rad"].append(lag_rad)
+        self._lag_poses[0].append(frame["ground_truth/base_T_probe"])
+        self._lag_poses[1].append(frame["base_T_vs"])
+
+    def _summary_arrays(self) -> dict:
+        """The SCAN-phase series as arrays, with how far the true probe trailed the commanded pose (evaluation
+        only): lag_m translation m, lag_rad angle rad (all frames in one call: 60 us per frame apart)."""
+        summary = {name: np.asarray(v, float) for name, v in self._summary.items()}
+        summary["lag_m"], summary["lag_rad"] = se3.distances(*self._lag_poses)
+        return summary
 
     def _stop_check(self, t: float, frame: dict) -> str | None:
         """A reason to stop safely now, or None."""

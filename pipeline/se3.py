@@ -107,6 +107,16 @@ def distance(a_T_b: np.ndarray, a_T_c: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(d[:3, 3])), float(np.linalg.norm(Rotation.from_matrix(d[:3, :3]).as_rotvec()))
 
 
+def distances(a_T_b: np.ndarray, a_T_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`distance` of each pair of two stacks of poses (N, 4, 4): translations (m) and rotations (rad),
+    (N,) each, the same bits as pair by pair (``vecdot`` is the 1-D norm's dot) in one scipy call."""
+    a_T_b, a_T_c = np.reshape(a_T_b, (-1, 4, 4)), np.reshape(a_T_c, (-1, 4, 4))
+    d = inv(a_T_b) @ a_T_c
+    translation = d[:, :3, 3]
+    rotvec = Rotation.from_matrix(d[:, :3, :3]).as_rotvec()
+    return np.sqrt(np.vecdot(translation, translation)), np.sqrt(np.vecdot(rotvec, rotvec))
+
+
 def interpolate(poses: np.ndarray, s: np.ndarray, s_query: np.ndarray) -> np.ndarray:
     """Poses at arc lengths ``s_query`` between poses (N, 4, 4) at increasing ``s`` (N,).
 

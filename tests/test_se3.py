@@ -66,3 +66,13 @@ def test_random_perturbation_has_the_requested_magnitudes():
     T = se3.random_perturbation(np.random.default_rng(3), 0.005, np.deg2rad(4))
     t, r = se3.distance(np.eye(4), T)
     assert t == pytest.approx(0.005) and r == pytest.approx(np.deg2rad(4))
+
+
+def test_distances_of_stacks_are_distance_pair_by_pair_bit_for_bit():
+    rng = np.random.default_rng(5)
+    a = np.stack([se3.random_perturbation(rng, rng.uniform(0, 0.5), angle) for angle in np.geomspace(1e-9, 3.1, 200)])
+    b = np.stack([T @ se3.random_perturbation(rng, rng.uniform(0, 0.01), rng.uniform(0, 0.2)) for T in a])
+    translations, rotations = se3.distances(a, b)
+    assert translations.tolist() == [se3.distance(x, y)[0] for x, y in zip(a, b)]
+    assert rotations.tolist() == [se3.distance(x, y)[1] for x, y in zip(a, b)]
+    assert se3.distances([], [])[0].shape == (0,) and se3.distances([], [])[1].shape == (0,)
