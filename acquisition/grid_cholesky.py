@@ -215,31 +215,52 @@ def _extend_add_pieces(children_of, front_index, front_start, sizes, own_sizes, 
     pair = np.repeat(np.arange(len(children)), lengths)
     within = np.arange(relative_start[-1]) - relative_start[pair]
     relative = lookup(parents[pair], front_index[front_start[children][pair] + own_sizes[children][pair] + within])
-    # runs [first, end) of consecutive parent rows, in child-local update rows
-    cut = np.flatnonzero((within == 0) | np.concatenate(([True], np.diff(relative) != 1)))
-    run_first = within[cut]
-    run_end = np.append(cut[1:], len(within)) - cut + run_first
-    run_pair = pair[cut]
-    # one piece per (run, column jc < run end), its rows from max(run first, jc), rhs diagonal left out
-    columns = np.minimum(run_end, lengths[run_pair] - 1)
-    piece_run = np.repeat(np.arange(len(cut)), columns)
-    jc = np.arange(len(piece_run)) - np.repeat(np.cumsum(columns) - columns, columns)
-    first = np.maximum(run_first[piece_run], jc)
-    length = run_end[piece_run] - first
-    t = run_pair[piece_run]
-    child, parent = children[t], parents[t]
-    uc = lengths[t]
-    source = update_base[child] + jc * uc + first
-    column = relative[relative_start[t] + jc]
-    row = relative[relative_start[t] + first]
-    s, f = own_sizes[parent], sizes[parent]
-    into_update = column >= s
-    destination = np.where(into_update, update_base[parent] + (column - s) * (f - s) + row - s,
-                           factor_start[parent] + column * f + row)
-    key = 2 * parent + into_update
-    by_key = np.argsort(key, kind="stable")
-    bounds = np.concatenate(([0], np.cumsum(np.bincount(key, minlength=2 * n_nodes))))
-    return tuple(a.astype(_INDEX) for a in (bounds, source[by_key], destination[by_key], length[by_key]))
+    counts = np.zeros(2 * n_nodes, np.int64)
+    _piece_loop(children, parents, lengths, relative, relative_start, own_sizes, update_base, factor_start,
+                sizes, counts, np.zeros((0, 3), np.int64))
+    bounds = np.concatenate(([0], np.cumsum(counts)))
+    pieces = np.zeros((bounds[-1], 3), np.int64)
+    _piece_loop(children, parents, lengths, relative, relative_start, own_sizes, update_base, factor_start,
+                sizes, bounds[:-1].copy(), pieces)
+    return tuple(a.astype(_INDEX) for a in (bounds, pieces[:, 0], pieces[:, 1], pieces[:, 2]))
+
+
+@numba.njit(cache=True)
+def _piece_loop(children, parents, lengths, relative, relative_start, own_sizes, update_base, factor_start, sizes,
+                next_slot, pieces):
+    """Enumerate the extend-add pieces child after child, run after run, column after column; each goes
+    to the group 2 parent + (lands in the parent's update matrix), at ``next_slot[group]`` (advanced).
+    With an empty ``pieces`` this counts them: next_slot starts at zeros and ends as the group sizes.
+
+    A run is a maximal stretch of a child's update rows that land on consecutive parent rows; the piece
+    of column jc of a run [first, end) covers its rows from max(first, jc) (lower triangle) for every
+    jc < end except the child's last column (the rhs row's diagonal, never used).
+    """
+    fill = len(pieces) > 0
+    for t in range(len(children)):
+        child, parent, uc = children[t], parents[t], lengths[t]
+        rel = relative[relative_start[t]:relative_start[t] + uc]
+        s, f = own_sizes[parent], sizes[parent]
+        run_first = 0
+        while run_first < uc:
+            run_end = run_first + 1
+            while run_end < uc and rel[run_end] == rel[run_end - 1] + 1:
+                run_end += 1
+            for jc in range(min(run_end, uc - 1)):
+                first = max(run_first, jc)
+                column, row = rel[jc], rel[first]
+                into_update = column >= s
+                group = 2 * parent + into_update
+                if fill:
+                    slot = next_slot[group]
+                    pieces[slot, 0] = update_base[child] + jc * uc + first
+                    if into_update:
+                        pieces[slot, 1] = update_base[parent] + (column - s) * (f - s) + row - s
+                    else:
+                        pieces[slot, 1] = factor_start[parent] + column * f + row
+                    pieces[slot, 2] = run_end - first
+                next_slot[group] += 1
+            run_first = run_end
 
 
 @numba.njit(**_NJIT)
