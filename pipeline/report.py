@@ -243,7 +243,7 @@ def _scan_section(scan, f: dict | None, figures_dir: Path) -> list[str]:
              f"steps, lambda min {get('lambda_min')} |",
              f"| power limit active (beta > 1) | {get('beta_active_fraction', '{:.1f} %', 100)} of control "
              f"steps, beta max {get('beta_max')} |",
-             f"| lowest tank level | {get('tank_min_j')} J (threshold {get('tank_threshold_j')} J) |", ""]
+             f"| lowest tank level | {_tank_level(f)} |", ""]
     config = summary.scan_config(scan)
     names = [_confidence_force_figure(scan, config, figures_dir / "scan_confidence_force.png")]
     if scan.control.get("time") is not None and len(scan.control["time"]):
@@ -292,6 +292,21 @@ def _confidence_force_figure(scan, config: dict, path: Path) -> Path:
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
+
+
+def _tank_level(f: dict) -> str:
+    """The lowest tank level of the scan figures ``f``, its joint and time, against the threshold epsilon."""
+    if "tank_min_j" not in f:
+        return "not recorded"
+    text = f"{f['tank_min_j']:.3f} J"
+    if "tank_min_joint" in f:
+        when = f" at {f['tank_min_time_s']:.1f} s" if "tank_min_time_s" in f else ""
+        text += f" ({f['tank_min_joint']}{when})"
+    if "tank_threshold_j" in f:
+        text += f"; threshold {f['tank_threshold_j']:.3f} J"
+        if "tank_low_fraction" in f:
+            text += f", a tank below it on {100 * f['tank_low_fraction']:.1f} % of control steps"
+    return text
 
 
 def _energy_power_figure(scan, config: dict, path: Path) -> Path:

@@ -83,7 +83,9 @@ def scan_figures(scan: Scan) -> dict:
     scan lines. lambda is active below 1 (energy limit), beta above 1 (power limit). The arm's closest
     approach to the bed (``arm_bed_clearance_min_mm``, its link and time) is the scan's own over every
     phase (its attributes), else the recorded frames'. ``probe_jitter_scan_mm``: how much the probe shakes
-    about its own course along the passes (:func:`probe_jitter_m`).
+    about its own course along the passes (:func:`probe_jitter_m`). The lowest tank level ``tank_min_j``
+    comes with its joint and time; ``tank_low_fraction`` is the share of control rows with a tank below
+    the threshold epsilon (that joint's torque scaled down: the controller's authority there reduced).
     """
     frames, control = scan.frames, scan.control
     in_scan = scan_phase_mask(scan)
@@ -121,9 +123,15 @@ def scan_figures(scan: Scan) -> dict:
     out.update(_closest_bed_approach(scan))
     out.update(_probe_jitter(scan, in_scan))
     if "tank_energy_j" in control and len(control["tank_energy_j"]):
-        out["tank_min_j"] = float(np.min(control["tank_energy_j"]))
+        tanks = control["tank_energy_j"]
+        row, joint = np.unravel_index(np.argmin(tanks), tanks.shape)
+        out["tank_min_j"] = float(tanks[row, joint])
+        out["tank_min_joint"] = f"A{joint + 1}"
+        if "time" in control:
+            out["tank_min_time_s"] = float(control["time"][row])
         if "tank_threshold_j" in saip:
             out["tank_threshold_j"] = float(saip["tank_threshold_j"])
+            out["tank_low_fraction"] = float(np.mean(np.any(tanks < saip["tank_threshold_j"], axis=1)))
     return out
 
 

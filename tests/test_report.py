@@ -65,7 +65,7 @@ def _write_scan(path: Path, config: dict, complete: bool = True) -> None:
     for i, energy in enumerate(ENERGY_J):
         w.append_control({"time": 0.2 * i, "total_energy_j": energy, "motion_power_w": [0.1, 0.7, 0.3, 0.2, 0.1][i],
                           "lambda": [1, 1, 0.5, 1, 1][i], "beta": [1, 1, 1, 2.0, 1][i],
-                          "tank_energy_j": np.full(7, 1.0) - 0.1 * i})
+                          "tank_energy_j": np.array([1.0, 1.0, 1.0 - 0.2475 * i, 1.0, 0.9, 1.0, 1.0])})
     w.close(complete=complete)
 
 
@@ -132,7 +132,9 @@ def test_report_holds_the_known_numbers(run_dir):
     assert "0.700 W (limit 1.000 W, 70 %)" in _row(text, "power peak")
     assert "20.0 % of control steps, lambda min 0.500" in _row(text, "energy limit active")
     assert "20.0 % of control steps, beta max 2.000" in _row(text, "power limit active")
-    assert "0.600 J" in _row(text, "lowest tank level")
+    # A3's tank drains to 0.010 J at 0.8 s, the last of 5 control rows: below epsilon on one
+    assert "0.010 J (A3 at 0.8 s); threshold 0.020 J, a tank below it on 20.0 % of control steps" in \
+        _row(text, "lowest tank level")
     # reconstruction: the volume holds the whole phantom, so every breast-tissue voxel is covered
     assert "**100.0 %**" in _row(text, "coverage")
     assert "7 of 8" in _row(text, "frames used")
