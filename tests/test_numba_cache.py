@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from pipeline import numba_cache, source_version
@@ -42,3 +43,20 @@ def test_numba_compiles_into_the_folder_of_this_source(tmp_path):
     out = subprocess.run([sys.executable, "-c", "from pipeline import numba_cache; print(numba_cache.configure())"],
                          env=env, cwd=source_version.ROOT, capture_output=True, text=True, check=True).stdout
     assert Path(out.strip()) == tmp_path / "mine"        # the user's own setting wins
+
+
+def test_folders_of_versions_unused_for_two_weeks_are_deleted(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["XDG_CACHE_HOME"] = str(tmp_path)
+    versions = tmp_path / "rbus" / "numba"
+    old, recent = versions / "0ld", versions / "recent"
+    for folder, age_days in ((old, numba_cache.KEEP_UNUSED_DAYS + 1), (recent, numba_cache.KEEP_UNUSED_DAYS - 1)):
+        folder.mkdir(parents=True)
+        (folder / "kernel.nbi").write_bytes(b"x")
+        stamp = time.time() - age_days * 86400.0
+        os.utime(folder, (stamp, stamp))
+    subprocess.run([sys.executable, "-c", "import pipeline"], env=env, cwd=source_version.ROOT, check=True)
+    assert not old.exists()
+    assert (recent / "kernel.nbi").exists()
+    current = versions / source_version.this_source()
+    assert current.is_dir() and time.time() - current.stat().st_mtime < 600   # marked as used now
