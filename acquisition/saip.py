@@ -147,7 +147,13 @@ class SaipParams:
     - Damping B: light (the joint damping also drags slow motions: tracking lag ~ B dq / K), enough to
       settle a step within about a second, and B dt / I << 1 for the distal joints at the 5 ms period.
     - Tanks: 1 J each (four times Emax), topped at 2 J; epsilon 0.02 J, below which the torque of that
-      joint is scaled down smoothly.
+      joint is scaled down smoothly. A tank per joint books only its own joint's exchange, so a long scan
+      moves energy between them: the spring's torques J^T W do work on the joints moving with them and
+      take it from those moving against them, while the total changes only by what the tissue and the
+      damping take. On the breast default job (4 radial diameters, 140 s) that moves 1.4 J out of A4's
+      tank (into A1's and A2's; all seven together lose 0.29 J): from 1 J it ran dry at 72 s and stayed
+      below epsilon for 7.7 s, A4's torque scaled down, the fourth pass 1.1 s longer. That job
+      (data/configs/default.toml) starts them at 2 J, topped at 4 J (lowest then 0.59 J, highest 3.0 J).
     """
 
     control_period_s: float = param(0.005, lo=0.001, hi=0.01, doc="FRI period, s (paper: 200 Hz)")
