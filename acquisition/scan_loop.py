@@ -186,7 +186,7 @@ class ClosedLoopScan:
         image_period = 1.0 / p.image_rate_hz
         ticks = np.arange(0.0, self.trajectory.duration_s + p.final_hold_s + period / 2, period)
         phases, refs, s_ref = self.trajectory.sample(ticks)
-        q_refs = self._postures(ticks, refs, fri.read().q)
+        q_refs = self._postures(ticks, refs, fri.read().q, self.trajectory.transit_postures(ticks))
         limit = np.inf if max_duration_s is None else max_duration_s   # on the robot's clock
         self._stop_reason = "completed"
         self._last_frame_t = None
@@ -266,12 +266,14 @@ class ClosedLoopScan:
                           summary=self._summary_arrays(),
                           closest_bed=closest, closest_bed_time_s=closest_t)
 
-    def _postures(self, times_s, base_T_refs, q0) -> np.ndarray | None:
-        """The null-space spring's reference postures (M, 7) along the reference, or None (no spring)."""
+    def _postures(self, times_s, base_T_refs, q0, given=None) -> np.ndarray | None:
+        """The null-space spring's reference postures (M, 7) along the reference (``given`` where finite: the
+        joint-space transits' own), or None (no spring)."""
         if self.posture_ik is None or self.session.controller.params.nullspace_stiffness_nm_per_rad == 0.0:
             return None
         m = self.session.model
-        return reference_postures(m.model, m.data, m.probe_frame, times_s, base_T_refs, q0, self.posture_ik)
+        return reference_postures(m.model, m.data, m.probe_frame, times_s, base_T_refs, q0, self.posture_ik,
+                                  given=given)
 
     def _collect(self, frame: dict) -> None:
         """Keep what the experiment table needs from a SCAN-phase frame."""

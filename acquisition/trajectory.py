@@ -13,7 +13,9 @@ Phases, in order (:class:`Phase`)::
     DONE      hold the start pose
 
 A plan of several passes (raster lines) is a :class:`MultiPassTrajectory`: one :class:`ScanTrajectory`
-per pass, each approaching from where the previous one lifted off, and only the last one retracting.
+per pass, each approaching from where the previous one lifted off, and only the last one retracting. The
+approach between two passes is a transit in joint space (:mod:`acquisition.joint_transit`, where the
+scan stage plans it: ``joint_transits``) or, without one, a Cartesian point-to-point phase.
 
 Point-to-point phases (APPROACH, RETRACT) take their configured duration, or longer where their turn would
 peak above ``max_rotation_rate_rad_s`` (:func:`point_to_point_s`): between the passes of a radial plan the
@@ -31,12 +33,16 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline import se3
 from pipeline.errors import InputError
 from pipeline.params import param
+
+if TYPE_CHECKING:
+    from acquisition.joint_transit import JointTransit
 
 
 @dataclass(frozen=True)
@@ -64,6 +70,13 @@ class TrajectoryParams:
     retract_duration_s: float = param(1.5, lo=0.1, hi=60.0,
                                       doc="time from the lifted pose to the start pose, s (longer where the turn "
                                           "would exceed max_rotation_rate_rad_s)")
+    joint_transits: bool = param(True,
+                                 doc="between the passes of a multi-pass plan, move along straight lines in joint "
+                                     "space (they stay inside the joint limits; acquisition/joint_transit.py) "
+                                     "instead of a Cartesian interpolation; at least approach_duration_s")
+    transit_bed_clearance_m: float = param(
+        0.02, lo=0.0, hi=0.5, doc="a joint-space transit whose arm would pass closer to the bed than this goes "
+                                  "through the start posture instead, m")
 
 
 class Phase(enum.IntEnum):
@@ -125,10 +138,13 @@ class ScanTrajectory:
     base_T_end : where RETRACT goes (default ``base_T_start``).
     retract : False ends the trajectory lifted off (RETRACT takes no time, DONE holds the lifted pose):
         a pass that another pass follows.
+    approach : a joint-space transit (:class:`acquisition.joint_transit.JointTransit`) from
+        ``base_T_start`` to the hover pose that is the APPROACH (its duration, its poses), or None: the
+        Cartesian point-to-point phase.
     """
 
     def __init__(self, waypoints: np.ndarray, s_m: np.ndarray, base_T_start: np.ndarray, params: TrajectoryParams,
-                 base_T_end: np.ndarray | None = None, retract: bool = True):
+                 base_T_end: np.ndarray | None = None, retract: bool = True, approach: JointTransit | None = None):
         waypoints = se3.check_rigid(waypoints, "plan waypoints")
         s_m = np.asarray(s_m, float)
         if waypoints.ndim != 3 or len(waypoints) < 2 or s_m.shape != (len(waypoints),):
@@ -146,12 +162,18 @@ class ScanTrajectory:
         self.base_T_start = se3.check_rigid(base_T_start, "start pose")
         self.hover = along_axis(waypoints[0], -params.approach_height_m)
         self.lifted = along_axis(waypoints[-1], -params.lift_height_m)
+        if approach is not None and not (np.allclose(approach.base_T_from, self.base_T_start, atol=1e-9)
+                                         and np.allclose(approach.base_T_to, self.hover, atol=1e-9)):
+            raise TrajectoryError("the joint-space approach does not run from the start pose to the pass's hover "
+                                  "pose; plan it for these poses (acquisition.joint_transit.joint_transits)")
+        self.approach = approach
         if not retract:
             self.base_T_end = self.lifted
         else:
             self.base_T_end = self.base_T_start if base_T_end is None else se3.check_rigid(base_T_end, "end pose")
         durations = {
-            Phase.APPROACH: point_to_point_s(self.base_T_start, self.hover, params.approach_duration_s, params),
+            Phase.APPROACH: point_to_point_s(self.base_T_start, self.hover, params.approach_duration_s, params)
+            if approach is None else approach.duration_s,
             Phase.DESCEND: params.approach_height_m / params.descend_speed_m_s,
             Phase.SETTLE: params.settle_s,
             Phase.SCAN: float(self.scan_times_s[-1]),
@@ -200,12 +222,28 @@ class ScanTrajectory:
         segments = {Phase.APPROACH: (self.base_T_start, self.hover), Phase.DESCEND: (self.hover, self.waypoints[0]),
                     Phase.SETTLE: (self.waypoints[0], self.waypoints[0]),
                     Phase.LIFT: (self.waypoints[-1], self.lifted), Phase.RETRACT: (self.lifted, self.base_T_end)}
+        if self.approach is not None:
+            del segments[Phase.APPROACH]
+            sel = phases == Phase.APPROACH
+            if sel.any():
+                poses[sel] = self.approach.poses(t[sel] - self.starts[Phase.APPROACH])
         _blend_segments(t, phases, poses, segments, self.starts, self.durations)
         sel = phases == Phase.SCAN
         if sel.any():
             s[sel] = np.interp(t[sel] - self.starts[Phase.SCAN], self.scan_times_s, self.s_m)
             poses[sel] = self.path_pose(s[sel])
         return phases, poses, s
+
+    def transit_postures(self, times_s: np.ndarray) -> np.ndarray:
+        """Joint postures (M, 7) rad of the joint-space approach at ``times_s`` (M,), NaN where there is none
+        (the null-space posture reference there, :func:`acquisition.posture.reference_postures`)."""
+        t = np.asarray(times_s, float)
+        out = np.full((len(t), 7), np.nan)
+        if self.approach is not None:
+            start = self.starts[Phase.APPROACH]
+            sel = (t >= start) & (t < start + self.durations[Phase.APPROACH])
+            out[sel] = self.approach.postures(t[sel] - start)
+        return out
 
 
 class MultiPassTrajectory:
@@ -220,17 +258,23 @@ class MultiPassTrajectory:
     waypoints : (N, 4, 4) planned base_T_probe; s_m : (N,) arc length, increasing within each pass.
     segment : (N,) pass index of each waypoint (non-decreasing; each pass at least 2 waypoints).
     base_T_start, params : as for :class:`ScanTrajectory`.
+    transits : one joint-space transit per pass boundary (:func:`acquisition.joint_transit.joint_transits`):
+        the APPROACH of passes 1, 2, ...; None (or a None entry): Cartesian approaches.
     """
 
     def __init__(self, waypoints: np.ndarray, s_m: np.ndarray, segment: np.ndarray, base_T_start: np.ndarray,
-                 params: TrajectoryParams):
+                 params: TrajectoryParams, transits: list[JointTransit | None] | None = None):
         segment = np.asarray(segment)
         if segment.shape != (len(waypoints),) or np.any(np.diff(segment) < 0):
             raise TrajectoryError(f"pass indices must be one per waypoint and non-decreasing; got {segment.shape} "
                                   f"for {len(waypoints)} waypoints; replan the path")
         s_m = np.asarray(s_m, float)
+        self.waypoints, self.s_m, self.segment = waypoints, s_m, segment
         bounds = np.flatnonzero(np.diff(segment)) + 1
         pieces = np.split(np.arange(len(waypoints)), bounds)
+        if transits is not None and len(transits) != len(pieces) - 1:
+            raise TrajectoryError(f"{len(transits)} joint-space transits for {len(pieces)} passes; plan one per "
+                                  f"pass boundary (acquisition.joint_transit.joint_transits)")
         self.passes: list[ScanTrajectory] = []
         start = base_T_start
         for k, idx in enumerate(pieces):
@@ -238,7 +282,9 @@ class MultiPassTrajectory:
                 raise TrajectoryError(f"pass {int(segment[idx[0]])} has a single waypoint ({int(idx[0])}); a pass needs "
                                       f"at least 2: replan with a longer pass or drop it")
             last = k == len(pieces) - 1
-            trajectory = ScanTrajectory(waypoints[idx], s_m[idx], start, params, base_T_end=base_T_start, retract=last)
+            approach = transits[k - 1] if transits is not None and k > 0 else None
+            trajectory = ScanTrajectory(waypoints[idx], s_m[idx], start, params, base_T_end=base_T_start, retract=last,
+                                        approach=approach)
             self.passes.append(trajectory)
             start = trajectory.lifted
         self.s_offsets_m = np.array([s_m[idx[0]] - s_m[0] for idx in pieces])
@@ -275,6 +321,15 @@ class MultiPassTrajectory:
             phases[sel], poses[sel], s[sel] = self.passes[j].sample(t[sel] - self.t_offsets_s[j])
             s[sel] += self.s_offsets_m[j]
         return phases, poses, s
+
+    def transit_postures(self, times_s: np.ndarray) -> np.ndarray:
+        """Joint postures (M, 7) rad of the joint-space transits at ``times_s`` (M,), NaN outside them."""
+        t = np.asarray(times_s, float)
+        k = np.clip(np.searchsorted(self.t_offsets_s, t, side="right") - 1, 0, len(self.passes) - 1)
+        out = np.full((len(t), 7), np.nan)
+        for j in np.unique(k):
+            out[k == j] = self.passes[j].transit_postures(t[k == j] - self.t_offsets_s[j])
+        return out
 
 
 def scan_timing(waypoints: np.ndarray, s_m: np.ndarray, params: TrajectoryParams) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 Before the robot moves, every waypoint (and the waypoint moved by the servo's translation bound along
 the probe axis) is checked for reach and joint limits on the robot model; the first bad one is named.
+The check's postures also give the joint-space transits between the passes of a multi-pass plan
+(:mod:`acquisition.joint_transit`).
 Then the closed loop (:mod:`acquisition.scan_loop`) runs on the simulated robot and scanner; each frame
 is appended to ``scan.h5`` and flushed, so a scan killed mid-way leaves every frame so far readable.
 """
@@ -15,10 +17,12 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from acquisition.clearance import BedClearance
 from acquisition.confidence import ConfidenceMapper
 from acquisition.contact import SimulationUnstableError
 from acquisition.faults import FaultSchedule
 from acquisition.image_source import ImageSource
+from acquisition.joint_transit import joint_transits
 from acquisition.placement import true_base_T_phantom
 from acquisition.probe import ProbeParams
 from acquisition.raycast import SurfaceRaycaster
@@ -68,11 +72,17 @@ def prepare(config: RunConfig, plan: Plan, tissue, base_T_phantom: np.ndarray, s
     m = session.model
     q_start = check_path(m.model, m.data, m.probe_frame, start[None], np.zeros(1), session.q_home,
                          replace(reach, check_offsets_m=(0.0,)))[0]
-    check_path(m.model, m.data, m.probe_frame, waypoints, plan.s, q_start, reach)
+    waypoint_postures = check_path(m.model, m.data, m.probe_frame, waypoints, plan.s, q_start, reach)
     session.reset(q_start)
     base_T_start = session.forward_kinematics(q_start)
     if len(np.unique(plan.segment)) > 1:
         trajectory = MultiPassTrajectory(waypoints, plan.s, plan.segment, base_T_start, config.trajectory)
+        if config.trajectory.joint_transits:
+            transits = joint_transits(m, trajectory, q_start, waypoint_postures, session.control_period_s,
+                                      config.reachability, config.saip.joint_limit_margin_rad,
+                                      BedClearance(config.scene))
+            trajectory = MultiPassTrajectory(waypoints, plan.s, plan.segment, base_T_start, config.trajectory,
+                                             transits)
     else:
         trajectory = ScanTrajectory(waypoints, plan.s, base_T_start, config.trajectory)
     feedforward = None
