@@ -107,10 +107,11 @@ class MujocoRobot:
         d.ctrl[:] = tau
         contact = self.contact_model
         if contact is None:
-            start_s, before = d.time, d.warning.number.copy()
+            start_s, counts = d.time, d.warning.number
+            before = counts.copy()
             for k in range(self.steps_per_period):
                 mujoco.mj_step(m, d)
-                warning = new_bad_state_warning(d.warning.number, before)
+                warning = new_bad_state_warning(counts, before)
                 if warning >= 0:
                     raise SimulationUnstableError.of(d, warning, start_s + k * m.opt.timestep)
             return
