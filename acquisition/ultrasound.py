@@ -317,6 +317,24 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
         _add_scatter(rf, c, p, direction, rows, t_m, weight, occupied, m, inv_cell, seed, s_re, s_im)
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _magnitude_area(by_re, by_im, out):
+    """The analytic signal's magnitude of the PSF outputs ``by_re`` = (re, im) * h_re and ``by_im`` = (re, im)
+    * h_im (N, C, 2) float32, averaged over each N / R rows into ``out`` (R, C) float32: cv2.resize INTER_AREA's
+    integer-factor arithmetic (the rows summed in order from 0, times 1 / factor, float32)."""
+    factor = by_re.shape[0] // out.shape[0]
+    scale = np.float32(1.0) / np.float32(factor)
+    out[:] = 0.0
+    for i in range(out.shape[0]):
+        for n in range(i * factor, (i + 1) * factor):
+            for c in range(out.shape[1]):   # along the row: the compiler vectorises it
+                re = by_re[n, c, 0] - by_im[n, c, 1]
+                im = by_im[n, c, 0] + by_re[n, c, 1]
+                out[i, c] += np.sqrt(re * re + im * im)
+        for c in range(out.shape[1]):
+            out[i, c] *= scale
+
+
 class UltrasoundSimulator:
     """B-mode frames of one tissue model through one probe.
 
@@ -353,6 +371,7 @@ class UltrasoundSimulator:
         # How far below a contact model's skin point the voxelised tissue may start and still couple.
         self.surface_tolerance_m = p.gel_gap_m + float(np.max(tissue.spacing_m))
         self.surface_step_m = 0.5 * float(np.min(tissue.spacing_m))
+        self.line_x_m = self.probe.line_x_m()
         _, dz_row = self.probe.pixel_spacing_m
         self.dz = dz_row / p.oversampling
         self.n_display = self.probe.rows * p.oversampling
@@ -404,13 +423,13 @@ class UltrasoundSimulator:
 
     def _lines(self, base_T_phantom: np.ndarray, base_T_probe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Face points of the scan lines (C, 3) and the beam direction (3,), phantom frame."""
+        base_T_phantom, base_T_probe = np.asarray(base_T_phantom, float), np.asarray(base_T_probe, float)
         for name, T in (("base_T_phantom", base_T_phantom), ("base_T_probe", base_T_probe)):
-            if np.shape(T) != (4, 4) or not np.all(np.isfinite(T)):
-                raise UltrasoundError(f"{name} must be a finite 4x4 pose, got shape {np.shape(T)}")
-        phantom_T_probe = se3.inv(np.asarray(base_T_phantom, float)) @ np.asarray(base_T_probe, float)
-        x = self.probe.line_x_m()
-        points = phantom_T_probe[:3, 3] + np.outer(x, phantom_T_probe[:3, 0])
-        return np.ascontiguousarray(points), np.ascontiguousarray(phantom_T_probe[:3, 2])
+            if T.shape != (4, 4) or not np.isfinite(T).all():
+                raise UltrasoundError(f"{name} must be a finite 4x4 pose, got shape {T.shape}")
+        phantom_T_probe = se3.inv(base_T_phantom) @ base_T_probe
+        points = phantom_T_probe[:3, 3] + np.outer(self.line_x_m, phantom_T_probe[:3, 0])
+        return points, np.ascontiguousarray(phantom_T_probe[:3, 2])
 
     def indentation(self, base_T_phantom: np.ndarray, base_T_probe: np.ndarray,
                     max_gap_m: float = 0.005) -> np.ndarray:
@@ -471,15 +490,11 @@ class UltrasoundSimulator:
         # One 2-channel pass per pulse component: (re, im) * h_re and (re, im) * h_im.
         by_re = cv2.sepFilter2D(rf, -1, self.lateral, self.axial_re, borderType=border)
         by_im = cv2.sepFilter2D(rf, -1, self.lateral, self.axial_im, borderType=border)
-        # |analytic signal| by NumPy: cv2.magnitude's last bit depends on where its buffers lie in memory
-        # (~40 of 58 000 samples per frame differed between calls on the same input)
-        power = by_re[..., 0] - by_im[..., 1]
-        power *= power
-        imaginary = by_im[..., 0] + by_re[..., 1]
-        imaginary *= imaginary
-        power += imaginary
-        magnitude = np.sqrt(power, out=power)
-        return cv2.resize(magnitude, (self.probe.columns, self.probe.rows), interpolation=cv2.INTER_AREA)
+        # |analytic signal| and the area resampling in one pass (0.16 -> 0.03 ms per frame); not cv2.magnitude,
+        # whose last bit depends on where its buffers lie in memory
+        envelope = np.empty((self.probe.rows, self.probe.columns), np.float32)
+        _magnitude_area(by_re, by_im, envelope)
+        return envelope
 
     def display(self, envelope: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Scanner display of an envelope (rows, columns): electronic noise, TGC, log compression -> uint8."""

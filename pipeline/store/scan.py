@@ -85,46 +85,51 @@ class _Rows:
         self._unwritten = 0
         self._extent = 0
         self._chunk = np.zeros(dataset.chunks, dataset.dtype)
+        self._chunk_rows = len(self._chunk)
+        self._write_chunk = dataset.id.write_direct_chunk   # h5py's .id is a property: bound once
         self._origin = (0,) * len(self.row_shape)
 
-    def append_row(self, value) -> None:
-        """Append one row ``value`` (shaped ``row_shape``, or reshapable to it), cast to the dataset's dtype."""
+    def append_row(self, value, write: bool = False) -> None:
+        """Append one row ``value`` (shaped ``row_shape``, or reshapable to it), cast to the dataset's dtype;
+        ``write``: and write its chunk now (as :meth:`write`)."""
         if np.shape(value) != self.row_shape:
             value = np.reshape(value, self.row_shape)
-        self._chunk[self._next_row()] = value
-        self._added(1)
+        at = self.rows % self._chunk_rows
+        if at == 0:
+            self._new_chunk()
+        self._chunk[at] = value
+        self.rows += 1
+        self._unwritten += 1
+        if write or at + 1 == self._chunk_rows:
+            self.write()
 
     def append(self, values: np.ndarray) -> None:
         """Append rows ``values`` (k, *row_shape), cast to the dataset's dtype."""
-        size, k, done = len(self._chunk), len(values), 0
+        size, k, done = self._chunk_rows, len(values), 0
         while done < k:
-            at = self._next_row()
+            at = self.rows % size
+            if at == 0:
+                self._new_chunk()
             n = min(size - at, k - done)
             self._chunk[at:at + n] = values[done:done + n]
-            self._added(n)
+            self.rows += n
+            self._unwritten += n
+            if at + n == size:
+                self.write()
             done += n
 
     def write(self) -> None:
         """Write the current chunk if it holds rows not written yet."""
         if self._unwritten:
             last = self.rows - 1
-            self.dataset.id.write_direct_chunk((last - last % len(self._chunk), *self._origin), self._chunk)
+            self._write_chunk((last - last % self._chunk_rows, *self._origin), self._chunk)
             self._unwritten = 0
 
-    def _next_row(self) -> int:
-        """Index in the chunk of the next row; a new chunk starts zeroed, with the extent grown to hold it."""
-        at = self.rows % len(self._chunk)
-        if at == 0:
-            self._chunk[:] = 0
-            self._extent = self.rows + len(self._chunk)
-            self.dataset.id.set_extent((self._extent, *self.row_shape))
-        return at
-
-    def _added(self, n: int) -> None:
-        self.rows += n
-        self._unwritten += n
-        if self.rows % len(self._chunk) == 0:
-            self.write()
+    def _new_chunk(self) -> None:
+        """Start the next chunk: zeroed, with the extent grown to hold it."""
+        self._chunk[:] = 0
+        self._extent = self.rows + self._chunk_rows
+        self.dataset.id.set_extent((self._extent, *self.row_shape))
 
     def trim(self) -> None:
         """Cut the extent to the rows appended."""
@@ -188,6 +193,7 @@ class ScanWriter:
                 dataset = where.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype,
                                                chunks=(chunk_rows, *shape))
                 self._datasets[group, name] = _Rows(dataset)
+        self._frame_rows = tuple(self._datasets["frames", name] for name in self._frame_names)
         self._n_frames = 0
         self._n_control = 0
         self._n_control_written = 0
@@ -197,10 +203,8 @@ class ScanWriter:
     def append_frame(self, values: dict[str, np.ndarray]) -> None:
         """Append one frame; every declared frame field must be given. Flushed before returning."""
         self._check("frames", self._frame_names, values, self._n_frames)
-        for name in self._frame_names:
-            rows = self._datasets["frames", name]
-            rows.append_row(values[name])
-            rows.write()
+        for name, rows in zip(self._frame_names, self._frame_rows):
+            rows.append_row(values[name], write=True)
         self._n_frames += 1
         self._set_count("n_frames", self._n_frames)
         if self._n_control - self._n_control_written >= CONTROL_BLOCK_ROWS:
