@@ -14,16 +14,19 @@ unchanged: a transit is one more way of filling the APPROACH phase of the refere
 
 Its postures (:func:`joint_transits`):
 
-- from: the posture reference at the end of pass k's LIFT, the minimum-norm IK branch the null-space
-  spring holds the arm on (:func:`acquisition.posture.reference_postures`, on the control ticks the scan
-  loop uses, so that the loop's own posture reference reaches exactly this posture there);
-- to: the IK of the hover pose warm-started from there with minimum-norm steps (the least joint motion),
-  kept out of the SAIP's joint-limit springs (``saip.joint_limit_margin_rad``); failing that, from the
-  pre-scan check's posture of the next pass's first waypoint, with its mid-range posture term;
+- from: the posture reference at the end of pass k's LIFT, the minimum-norm IK branch the arm follows
+  (within ~0.06 rad on the breast default without the null-space spring) and the null-space spring holds
+  it on (:func:`acquisition.posture.reference_postures`, on the control ticks the scan loop uses, so that
+  the loop's own posture reference reaches exactly this posture there);
+- to: where that branch would arrive along the Cartesian approach, solved onto the hover pose with
+  minimum-norm steps and kept out of the SAIP's joint-limit springs (``saip.joint_limit_margin_rad``):
+  the posture the arm would have reached, without the postures past a limit on the way; failing that,
+  the IK from the pre-scan check's posture of the next pass's first waypoint;
 - a line whose arm would pass closer to the bed than ``transit_bed_clearance_m`` (its link shapes at
   samples along it, :class:`acquisition.clearance.BedClearance`) is replaced by two, through the scan's
-  start posture (under the breast, away from the bed). On the breast default with 5 mm normals the
-  direct line from pass 2 to pass 3 would take the probe holder 32 mm into the bed.
+  start posture (under the breast, away from the bed); where that is not clear either (or the hover pose
+  has no posture in the margin) the approach stays Cartesian. On the breast default the direct line
+  from pass 2 to pass 3 would take the probe holder 32 mm into the bed.
 
 The IK's residual at the ends is blended out along the transit, so it starts and ends exactly at the
 lifted and hover poses.
@@ -37,9 +40,9 @@ import numpy as np
 
 from acquisition.clearance import BedClearance
 from acquisition.posture import reference_postures
-from acquisition.reachability import ReachabilityError, ReachabilityParams, solve_ik
-from acquisition.robot_model import JOINT_NAMES, RobotModel
-from acquisition.trajectory import MINIMUM_JERK_PEAK_RATE, MultiPassTrajectory, TrajectoryParams, minimum_jerk
+from acquisition.reachability import ReachabilityParams, solve_ik
+from acquisition.robot_model import RobotModel
+from acquisition.trajectory import MINIMUM_JERK_PEAK_RATE, MultiPassTrajectory, Phase, TrajectoryParams, minimum_jerk
 from pipeline import se3
 
 # The hover postures are solved with this many times the check's iterations: a joint held at its clamp (A6
@@ -119,7 +122,7 @@ def transit_duration_s(robot: RobotModel, q_from: np.ndarray, q_to: np.ndarray, 
 
 def joint_transits(robot: RobotModel, trajectory: MultiPassTrajectory, q_start: np.ndarray,
                    waypoint_postures: np.ndarray, period_s: float, ik: ReachabilityParams,
-                   limit_margin_rad: float, bed: BedClearance) -> list[JointTransit]:
+                   limit_margin_rad: float, bed: BedClearance) -> list[JointTransit | None]:
     """One transit per pass boundary of ``trajectory`` (planned with Cartesian approaches), from pass k's
     lifted pose to pass k+1's hover pose (the module docstring says how).
 
@@ -137,8 +140,8 @@ def joint_transits(robot: RobotModel, trajectory: MultiPassTrajectory, q_start: 
         start there), rad.
     bed : the arm's clearance to the bed.
 
-    Raises :class:`acquisition.reachability.ReachabilityError` naming the pass when a hover pose has no
-    posture within the margin, or no transit keeps ``transit_bed_clearance_m`` from the bed.
+    Returns one entry per pass boundary: the transit, or None where the hover pose has no posture within
+    the margin or no route keeps ``transit_bed_clearance_m`` from the bed (that approach stays Cartesian).
     """
     params = trajectory.params
     hover_ik = replace(ik, limit_margin_rad=limit_margin_rad, iterations=_ITERATIONS_FACTOR * ik.iterations,
@@ -155,8 +158,14 @@ def joint_transits(robot: RobotModel, trajectory: MultiPassTrajectory, q_start: 
         q_from = reference_postures(robot.model, robot.data, robot.probe_frame, ticks, refs, q_start, ik,
                                     given=planned.transit_postures(ticks))[-1]
         previous, following = planned.passes[k], planned.passes[k + 1]
-        q_to = _hover_posture(robot, following.hover, q_from, waypoint_postures[firsts[k]], hover_ik, k + 1)
-        knots = clear_route(bed, q_from, q_to, q_start, params.transit_bed_clearance_m, k)
+        # where that branch would arrive at the hover pose along the Cartesian approach
+        approach = np.arange(0.0, following.durations[Phase.APPROACH] + period_s / 2, period_s)
+        _, refs, _ = following.sample(approach)
+        q_arrival = reference_postures(robot.model, robot.data, robot.probe_frame, approach, refs, q_from, ik)[-1]
+        q_to = _hover_posture(robot, following.hover, q_arrival, waypoint_postures[firsts[k]], hover_ik)
+        knots = None if q_to is None else clear_route(bed, q_from, q_to, q_start, params.transit_bed_clearance_m)
+        if knots is None:
+            continue          # no hover posture in the margin, or no clear line: this transit stays Cartesian
         durations = [transit_duration_s(robot, a, b, params.approach_duration_s / (len(knots) - 1), params)
                      for a, b in zip(knots[:-1], knots[1:])]
         transits[k] = JointTransit(robot, np.array(knots), np.array(durations), previous.lifted, following.hover)
@@ -168,35 +177,23 @@ def _line(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
     return q_from + np.linspace(0.0, 1.0, _LINE_SAMPLES + 1)[:, None] * (q_to - q_from)
 
 
-def _hover_posture(robot: RobotModel, base_T_hover: np.ndarray, q_from: np.ndarray, q_check: np.ndarray,
-                   ik: ReachabilityParams, k: int) -> np.ndarray:
-    """The hover pose's posture (7,): minimum-norm IK from ``q_from``, else from the check's posture
-    ``q_check`` with the mid-range term, within the limits' margin; or raise naming pass ``k``."""
-    result = solve_ik(robot.model, robot.data, robot.probe_frame, base_T_hover, q_from, replace(ik, posture_gain=0.0))
-    if not result.converged:
-        result = solve_ik(robot.model, robot.data, robot.probe_frame, base_T_hover, q_check, ik)
-    if not result.converged:
-        joint = JOINT_NAMES[int(np.argmin(np.minimum(result.q - robot.q_min, robot.q_max - result.q)))]
-        raise ReachabilityError(
-            f"the hover pose before pass {k} (position {np.array2string(base_T_hover[:3, 3], precision=3)} m) has "
-            f"no posture {ik.limit_margin_rad:.2f} rad inside the joint limits (residual "
-            f"{result.position_error_m * 1e3:.1f} mm, {np.rad2deg(result.rotation_error_rad):.1f} deg; closest to "
-            f"its limit: {joint}); lower trajectory.approach_height_m or set trajectory.joint_transits = false")
-    return result.q
+def _hover_posture(robot: RobotModel, base_T_hover: np.ndarray, q_arrival: np.ndarray, q_check: np.ndarray,
+                   ik: ReachabilityParams) -> np.ndarray | None:
+    """The hover pose's posture (7,): minimum-norm IK from ``q_arrival``, else IK from the check's posture
+    ``q_check`` with the mid-range term, within the limits' margin; None if neither converges."""
+    for q_warm, settings in ((q_arrival, replace(ik, posture_gain=0.0)), (q_check, ik)):
+        result = solve_ik(robot.model, robot.data, robot.probe_frame, base_T_hover, q_warm, settings)
+        if result.converged:
+            return result.q
+    return None
 
 
-def clear_route(bed: BedClearance, q_from: np.ndarray, q_to: np.ndarray, q_via: np.ndarray, clearance_m: float,
-                k: int = 0) -> list[np.ndarray]:
+def clear_route(bed: BedClearance, q_from: np.ndarray, q_to: np.ndarray, q_via: np.ndarray,
+                clearance_m: float) -> list[np.ndarray] | None:
     """The postures of a transit from ``q_from`` to ``q_to`` (7,) rad whose lines keep ``clearance_m`` from
     the bed (at :data:`_LINE_SAMPLES` + 1 postures each): the two ends, else the ends through ``q_via``
-    (the scan's start posture); or raise :class:`acquisition.reachability.ReachabilityError` naming the
-    transit after pass ``k``."""
+    (the scan's start posture), else None."""
     for route in ([q_from, q_to], [q_from, q_via, q_to]):
-        closest = min((bed(q) for a, b in zip(route[:-1], route[1:]) for q in _line(a, b)),
-                      key=lambda c: c.distance_m)
-        if closest.distance_m >= clearance_m:
+        if all(bed(q).distance_m >= clearance_m for a, b in zip(route[:-1], route[1:]) for q in _line(a, b)):
             return route
-    raise ReachabilityError(
-        f"the joint-space transit after pass {k} brings {closest.link_name} {closest.distance_m * 1e3:.1f} mm "
-        f"from the bed, directly and through the start posture (trajectory.transit_bed_clearance_m "
-        f"{clearance_m * 1e3:.0f} mm); raise scan.start_clearance_m or set trajectory.joint_transits = false")
+    return None

@@ -11,7 +11,7 @@ import pytest
 from acquisition.clearance import BedClearance
 from acquisition.joint_transit import JointTransit, clear_route, joint_transits, transit_duration_s
 from acquisition.posture import reference_postures
-from acquisition.reachability import ReachabilityError, ReachabilityParams, solve_ik
+from acquisition.reachability import ReachabilityParams, solve_ik
 from acquisition.robot_model import HOME_Q, RobotModel
 from acquisition.scene import SceneParams
 from acquisition.trajectory import MultiPassTrajectory, Phase, TrajectoryError, TrajectoryParams
@@ -153,7 +153,7 @@ def test_multi_pass_transit_joins_the_passes_and_the_posture_reference(robot):
     assert np.abs(np.diff(postures, axis=0)).max() < 0.01
 
 
-def test_a_line_too_close_to_the_bed_goes_through_the_start_posture_or_is_refused():
+def test_a_line_too_close_to_the_bed_goes_through_the_start_posture_or_is_not_taken():
     """On the default scene the line between Q_FAR_A and Q_FAR_B takes the probe holder 13 mm into the bed
     (its ends 116 and 394 mm from it); through a posture 150 mm below the home posture's probe it keeps 82
     mm (seeded search); Q_A -> Q_B keeps 141 mm."""
@@ -163,8 +163,17 @@ def test_a_line_too_close_to_the_bed_goes_through_the_start_posture_or_is_refuse
     assert len(route) == 3 and route[1] is Q_LOW
     line = [bed(q).distance_m for q in Q_FAR_A + np.linspace(0.0, 1.0, 65)[:, None] * (Q_FAR_B - Q_FAR_A)]
     assert min(line) < 0.0 < min(line[0], line[-1]) - 0.1
-    with pytest.raises(ReachabilityError, match="through the start posture"):
-        clear_route(bed, Q_FAR_A, Q_FAR_B, Q_LOW, 0.1, k=2)
+    assert clear_route(bed, Q_FAR_A, Q_FAR_B, Q_LOW, 0.1) is None
+
+
+def test_no_clear_route_leaves_the_approach_cartesian(robot):
+    params = TrajectoryParams(transit_bed_clearance_m=0.4)     # further than the bed is from anything here
+    waypoints, s, segment, _, cartesian, transits = _plan_transits(robot, params)
+    assert transits == [None]
+    traj = MultiPassTrajectory(waypoints, s, segment, cartesian.base_T_start, params, transits)
+    t = np.linspace(0.0, traj.duration_s, 500)
+    np.testing.assert_array_equal(traj.sample(t)[1], cartesian.sample(t)[1])
+    assert not np.isfinite(traj.transit_postures(t)).any()
 
 
 def test_a_transit_that_does_not_join_the_pass_is_refused(robot):
