@@ -15,7 +15,8 @@ unchanged: a transit is one more way of filling the APPROACH phase of the refere
 Its postures (:func:`joint_transits`):
 
 - from: the posture reference at the end of pass k's LIFT, the minimum-norm IK branch the arm follows
-  (within ~0.06 rad on the breast default without the null-space spring) and the null-space spring holds
+  (without the null-space spring, within 0.03-0.05 rad at four of the five transits of the breast
+  default's two plans, 0.31 rad where it drifted into A5's limit spring) and the null-space spring holds
   it on (:func:`acquisition.posture.reference_postures`, on the control ticks the scan loop uses, so that
   the loop's own posture reference reaches exactly this posture there);
 - to: where that branch would arrive along the Cartesian approach, solved onto the hover pose with
@@ -26,7 +27,7 @@ Its postures (:func:`joint_transits`):
   samples along it, :class:`acquisition.clearance.BedClearance`) is replaced by two, through the scan's
   start posture (under the breast, away from the bed); where that is not clear either (or the hover pose
   has no posture in the margin) the approach stays Cartesian. On the breast default the direct line
-  from pass 2 to pass 3 would take the probe holder 32 mm into the bed.
+  from pass 2 to pass 3 would take the probe holder 26 mm into the bed.
 
 The IK's residual at the ends is blended out along the transit, so it starts and ends exactly at the
 lifted and hover poses.

@@ -287,7 +287,8 @@ def test_mean_skin_normal_smooths_the_orientation_on_the_breast_mri():
     from pipeline.config import load_config
     cfg = load_config(Path(__file__).resolve().parents[1] / "data" / "configs" / "default.toml")
     tissue = load_tissue_model(cfg)
-    params = dataclasses.replace(cfg.plan, drop_unreachable=False, radial_passes=2, max_tilt_deg=90.0)
+    params = dataclasses.replace(cfg.plan, drop_unreachable=False, radial_passes=2, max_tilt_deg=90.0,
+                                 normal_radius_m=0.0)
     single = plan_path(tissue.surface_vertices_m, tissue.surface_faces, params)
     footprint = plan_path(tissue.surface_vertices_m, tissue.surface_faces,
                           dataclasses.replace(params, normal_radius_m=0.005))

@@ -196,8 +196,10 @@ def run(config: RunConfig, out_dir: str | Path, plan_file: str | Path | None = N
         f"servo {'on (' + config.servo.controller + ')' if config.servo.enabled else 'off'} -> {path}")
     if isinstance(loop.trajectory, MultiPassTrajectory) and config.trajectory.joint_transits:
         joint = sum(p.approach is not None for p in loop.trajectory.passes)
-        say(f"scan: {joint} of {len(loop.trajectory.passes) - 1} transits between the passes in joint space "
-            f"(the others Cartesian: no route clear of the bed, acquisition/joint_transit.py)")
+        total = len(loop.trajectory.passes) - 1
+        say(f"scan: {joint} of {total} transits between the passes in joint space"
+            + (" (the others Cartesian: no route clear of the bed, acquisition/joint_transit.py)" if joint < total
+               else ""))
     with stage_recording(out_dir, "scan") as rec:
         log_static(rec, tissue, truth, loop.session)
         result = scan_to_file(loop, writer, rec=rec)
