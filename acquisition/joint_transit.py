@@ -29,8 +29,9 @@ Its postures (:func:`joint_transits`):
   has no posture in the margin) the approach stays Cartesian. On the breast default the direct line
   from pass 2 to pass 3 would take the probe holder 26 mm into the bed.
 
-The IK's residual at the ends is blended out along the transit, so it starts and ends exactly at the
-lifted and hover poses.
+The end postures' residual from the end poses is blended out along the transit, so it starts and ends
+exactly at the lifted and hover poses (< 0.1 mm on the breast default, but 1.7 mm / 0.4 deg at the
+lifted pose before its third transit, where the posture reference holds A6 at the check's margin).
 """
 
 from __future__ import annotations
