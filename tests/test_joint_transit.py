@@ -14,7 +14,7 @@ from acquisition.posture import reference_postures
 from acquisition.reachability import ReachabilityParams, solve_ik
 from acquisition.robot_model import HOME_Q, RobotModel
 from acquisition.scene import SceneParams
-from acquisition.trajectory import MultiPassTrajectory, Phase, TrajectoryError, TrajectoryParams
+from acquisition.trajectory import MultiPassTrajectory, Phase, ScanTrajectory, TrajectoryError, TrajectoryParams
 from pipeline import se3
 
 # Two postures inside the limits (A2 and A6 0.2 rad from theirs, as along the breast default's passes) whose
@@ -184,3 +184,26 @@ def test_a_transit_that_does_not_join_the_pass_is_refused(robot):
                             replace(params, approach_height_m=0.02), transits)
     with pytest.raises(TrajectoryError, match="one per"):
         MultiPassTrajectory(waypoints, s, segment, cartesian.base_T_start, params, transits * 2)
+
+
+def test_the_scan_stage_plans_joint_transits_for_a_raster_and_none_for_a_line():
+    """The paper phantom scanned by two 20 mm raster passes (tests/test_scan_loop.py's short settings): the
+    scan stage's reference approaches the second pass along a joint-space transit from the first's lifted
+    pose; off, or for a single line, there is none."""
+    from pipeline.stages.scan import prepare
+    from tests.planned_phantom import planned_phantom
+    from tests.test_scan_loop import _config
+
+    cfg = _config(plan={"path": "raster", "length_m": 0.02, "width_m": 0.01, "line_spacing_m": 0.01})
+    tissue, truth, plan = planned_phantom(cfg)
+    assert len(np.unique(plan.segment)) == 2
+    trajectory = prepare(cfg, plan, tissue, truth, seed=3).trajectory
+    transit = trajectory.passes[1].approach
+    assert isinstance(transit, JointTransit)
+    np.testing.assert_array_equal(transit.base_T_from, trajectory.passes[0].lifted)
+    cartesian = prepare(replace(cfg, trajectory=replace(cfg.trajectory, joint_transits=False)), plan, tissue, truth,
+                        seed=3).trajectory
+    assert cartesian.passes[1].approach is None
+    line_tissue, line_truth, line_plan = planned_phantom(_config())
+    single = prepare(_config(), line_plan, line_tissue, line_truth, seed=3).trajectory
+    assert isinstance(single, ScanTrajectory) and single.approach is None
