@@ -189,18 +189,24 @@ def test_a_transit_that_does_not_join_the_pass_is_refused(robot):
 def test_the_scan_stage_plans_joint_transits_for_a_raster_and_none_for_a_line():
     """The paper phantom scanned by two 20 mm raster passes (tests/test_scan_loop.py's short settings): the
     scan stage's reference approaches the second pass along a joint-space transit from the first's lifted
-    pose; off, or for a single line, there is none."""
+    pose, and the closed loop completes through it within E_max / P_max (~18 s); off, or for a single
+    line, there is no transit."""
     from pipeline.stages.scan import prepare
     from tests.planned_phantom import planned_phantom
-    from tests.test_scan_loop import _config
+    from tests.test_scan_loop import _config, _limits_held
 
     cfg = _config(plan={"path": "raster", "length_m": 0.02, "width_m": 0.01, "line_spacing_m": 0.01})
     tissue, truth, plan = planned_phantom(cfg)
     assert len(np.unique(plan.segment)) == 2
-    trajectory = prepare(cfg, plan, tissue, truth, seed=3).trajectory
+    loop = prepare(cfg, plan, tissue, truth, seed=3)
+    trajectory = loop.trajectory
     transit = trajectory.passes[1].approach
     assert isinstance(transit, JointTransit)
     np.testing.assert_array_equal(transit.base_T_from, trajectory.passes[0].lifted)
+    control = []
+    result = loop.run(on_control=control.append)
+    assert result.stop_reason == "completed"
+    _limits_held(control, loop)
     cartesian = prepare(replace(cfg, trajectory=replace(cfg.trajectory, joint_transits=False)), plan, tissue, truth,
                         seed=3).trajectory
     assert cartesian.passes[1].approach is None
