@@ -32,10 +32,13 @@ dissections chosen by a flop/front-count cost model (up to 8 % fewer flops, no f
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+from pathlib import Path
 
 import numba
 import numpy as np
+import scipy
 from numba.extending import get_cython_function_address
 
 LEAF_SIZE = 16  # a rectangle of at most this many unknowns is one dense block (measured: 8-32 alike)
@@ -60,6 +63,33 @@ def _blas(name: str, n_args: int):
 _DSYRK = _blas("dsyrk", 10)
 _DGEMM = _blas("dgemm", 13)
 _CHARS = np.frombuffer(b"LNT", dtype=np.uint8).copy()  # the BLAS option letters, by pointer
+
+
+def _openblas_thread_setter():
+    """``openblas_set_num_threads_local`` (sets the thread count, returns the previous one) of the OpenBLAS
+    behind SciPy's BLAS (the wheels' ``scipy.libs/libscipy_openblas*.so``), or None for another BLAS."""
+    for path in sorted(Path(scipy.__file__).parent.with_name("scipy.libs").glob("libscipy_openblas*.so*")):
+        setter = getattr(ctypes.CDLL(str(path)), "openblas_set_num_threads_local", None)
+        if setter is not None:
+            setter.restype, setter.argtypes = ctypes.c_int, [ctypes.c_int]
+            return setter
+    return None
+
+
+_SET_BLAS_THREADS = _openblas_thread_setter()
+
+
+@contextlib.contextmanager
+def _one_blas_thread():
+    """OpenBLAS on one thread within: the ~1700 BLAS calls of a factorisation are small, and a threaded
+    OpenBLAS spins more than it computes (without OPENBLAS_NUM_THREADS=1, on 2 busy cores: 145 x 100
+    maps 8.9 -> 64 ms, 512 x 512 0.22 -> 1.16 s). Restored after; setting it costs ~1 us."""
+    previous = _SET_BLAS_THREADS(1) if _SET_BLAS_THREADS is not None else None
+    try:
+        yield
+    finally:
+        if previous is not None:
+            _SET_BLAS_THREADS(previous)
 
 
 class NotPositiveDefiniteError(ValueError):
@@ -159,9 +189,10 @@ class GridCholesky:
         self._values[:n] = np.ravel(diagonal)
         np.negative(np.ravel(conductances), out=self._values[n:5 * n])
         self._values[5 * n:] = np.ravel(rhs)
-        failed = _factor(self._work, self._values, self._entry_start, self._entry_dst, self._entry_src,
-                         *self._pieces, self._sizes, self._own_sizes, self._factor_start, self._update_base,
-                         self._ints, self._doubles, _CHARS, _DSYRK, _DGEMM)
+        with _one_blas_thread():
+            failed = _factor(self._work, self._values, self._entry_start, self._entry_dst, self._entry_src,
+                             *self._pieces, self._sizes, self._own_sizes, self._factor_start, self._update_base,
+                             self._ints, self._doubles, _CHARS, _DSYRK, _DGEMM)
         if failed >= 0:
             raise NotPositiveDefiniteError(f"matrix is not positive definite (a pivot of dissection node "
                                            f"{failed} is <= 0); check the diagonal and conductances")

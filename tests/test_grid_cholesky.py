@@ -101,3 +101,28 @@ def test_an_indefinite_matrix_is_refused():
 def test_an_empty_grid_is_refused():
     with pytest.raises(ValueError, match="at least one row"):
         GridCholesky((0, 5))
+
+
+def test_blas_runs_on_one_thread_during_the_factorisation_and_is_restored_after():
+    """Without OPENBLAS_NUM_THREADS=1 a threaded OpenBLAS spins on the ~1700 small calls; the solve sets
+    SciPy's OpenBLAS to one thread for the factorisation and gives the previous count back."""
+    from acquisition import grid_cholesky
+    assert grid_cholesky._SET_BLAS_THREADS is not None     # SciPy's wheel bundles OpenBLAS here
+    seen = []
+    factor = grid_cholesky._factor
+
+    def spying_factor(*args):
+        seen.append(grid_cholesky._SET_BLAS_THREADS(1))      # returns the count in force, then re-sets 1
+        return factor(*args)
+
+    rng = np.random.default_rng(3)
+    diagonal, conductances = laplacian_system((12, 9), rng)
+    before = grid_cholesky._SET_BLAS_THREADS(3)
+    try:
+        grid_cholesky._factor = spying_factor
+        GridCholesky((12, 9)).solve(diagonal, conductances, rng.standard_normal((12, 9)))
+        assert seen == [1]
+        assert grid_cholesky._SET_BLAS_THREADS(3) == 3         # restored
+    finally:
+        grid_cholesky._factor = factor
+        grid_cholesky._SET_BLAS_THREADS(before)
