@@ -14,6 +14,17 @@ from pipeline.stages.plan import make_plan
 from pipeline.store.plan import Plan
 
 
+# A short phantom scan (6 cm line, 12 Hz images) for tests that need a whole scan.h5 quickly: the
+# config file's text, over the default config.
+SHORT_SCAN_TOML = """
+[plan]
+length_m = 0.06
+centre_m = [0.0, -0.06]
+[scan]
+image_rate_hz = 12.0
+"""
+
+
 class PlannedPhantom(NamedTuple):
     """tissue: the config's tissue model; true_base_T_phantom (4, 4): its true pose ([placement]);
     plan: ``[plan]`` on its skin at that pose (no calibration error), carrying the true pose."""

@@ -15,16 +15,7 @@ from pipeline import se3
 from pipeline.config import load_config
 from pipeline.store.plan import write_plan
 from pipeline.store.scan import read_scan
-from tests.planned_phantom import planned_phantom
-
-CONFIG = """
-[plan]
-length_m = 0.06
-centre_m = [0.0, -0.06]
-[scan]
-image_rate_hz = 12.0
-"""
-
+from tests.planned_phantom import SHORT_SCAN_TOML, planned_phantom
 
 def _frames_written(path: Path) -> int:
     try:
@@ -36,7 +27,7 @@ def _frames_written(path: Path) -> int:
 
 def test_sigkill_mid_scan_leaves_every_frame_readable(tmp_path):
     config_file = tmp_path / "config.toml"
-    config_file.write_text(CONFIG)
+    config_file.write_text(SHORT_SCAN_TOML)
     cfg = load_config(config_file)
     write_plan(tmp_path / "plan.h5", planned_phantom(cfg).plan)
     scan_file = tmp_path / "scan.h5"

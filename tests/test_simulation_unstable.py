@@ -15,7 +15,7 @@ from acquisition.trajectory import Phase
 from pipeline.config import load_config
 from pipeline.stages.scan import open_scan_file, prepare, scan_to_file
 from pipeline.store.scan import read_scan
-from tests.planned_phantom import planned_phantom
+from tests.planned_phantom import SHORT_SCAN_TOML, planned_phantom
 
 
 @pytest.fixture(autouse=True)
@@ -77,17 +77,8 @@ def test_a_diverging_free_space_step_is_refused():
     assert isinstance(error.value, ValueError)              # the CLI prints it as one line, exit status 2
 
 
-CONFIG = """
-[plan]
-length_m = 0.06
-centre_m = [0.0, -0.06]
-[scan]
-image_rate_hz = 12.0
-"""
-
-
 def test_a_scan_whose_physics_fails_stops_there_with_every_frame_readable(tmp_path):
-    (tmp_path / "config.toml").write_text(CONFIG)
+    (tmp_path / "config.toml").write_text(SHORT_SCAN_TOML)
     cfg = load_config(tmp_path / "config.toml")
     phantom = planned_phantom(cfg)
     loop = prepare(cfg, phantom.plan, phantom.tissue, phantom.true_base_T_phantom, cfg.seed)
