@@ -3,7 +3,8 @@
 Inverse kinematics by damped least squares on pinocchio's frame Jacobian (local frame), warm-started
 from the previous waypoint's solution so the whole path is one continuous joint-space branch. The arm
 has 7 joints for a 6-DoF pose: the redundancy is spent, in the Jacobian's null space, on moving every
-joint towards the middle of its range, so the solver does not run into a limit a better posture avoids. Joint limits are enforced while iterating (clamped, with a margin); a waypoint is refused when
+joint towards the middle of its range, so the solver does not run into a limit a better posture avoids. Joint limits are enforced while iterating (clamped, with a margin); a waypoint is refused when,
+from the warm start and from the home posture, with the posture term and with minimum-norm steps alone,
 
 - the pose cannot be reached (residual above the tolerance after the iterations), or
 - reaching it needs a joint within ``limit_margin_rad`` of its limit.
@@ -16,7 +17,7 @@ repetitions) do not solve the same inverse kinematics again (~2 s per scan of th
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pinocchio as pin
@@ -163,9 +164,7 @@ def _check_waypoint(model: pin.Model, data: pin.Data, frame_id: int, base_T_prob
     for offset in params.check_offsets_m:
         target = base_T_probe.copy()
         target[:3, 3] += offset * base_T_probe[:3, 2]
-        result = solve_ik(model, data, frame_id, target, q, params)
-        if not result.converged:  # the warm start may sit in a poor posture: retry from the home posture
-            result = solve_ik(model, data, frame_id, target, HOME_Q, params)
+        result = _first_converged(model, data, frame_id, target, q, params)
         if not result.converged:
             free = solve_ik(model, data, frame_id, target, q, params, respect_limits=False)
             near = _near_limit(model, result.q, params.limit_margin_rad) if free.converged else None
@@ -176,6 +175,28 @@ def _check_waypoint(model: pin.Model, data: pin.Data, frame_id: int, base_T_prob
         if offset == params.check_offsets_m[0]:
             q_next = result.q
     return q_next, None
+
+
+def _first_converged(model: pin.Model, data: pin.Data, frame_id: int, base_T_target: np.ndarray, q: np.ndarray,
+                     params: ReachabilityParams) -> IKResult:
+    """IK of one pose from the warm start ``q``, then from the home posture (the warm start may sit in a poor
+    posture), then both again with minimum-norm steps alone (``posture_gain`` 0, the branch the scan's posture
+    reference follows, :mod:`acquisition.posture`): the mid-range posture term can pull a joint onto its
+    margin where the pose needs it a little further, and the clamped steps then slide along that bound too
+    slowly to converge within the iterations. Returns the first converged result, else the home posture's
+    with the posture term (whose joint at its bound names the refusal)."""
+    result = solve_ik(model, data, frame_id, base_T_target, q, params)
+    if result.converged:
+        return result
+    home = solve_ik(model, data, frame_id, base_T_target, HOME_Q, params)
+    if home.converged or params.posture_gain == 0:
+        return home
+    plain = replace(params, posture_gain=0.0)
+    for q_start in (q, HOME_Q):
+        result = solve_ik(model, data, frame_id, base_T_target, q_start, plain)
+        if result.converged:
+            return result
+    return home
 
 
 def _near_limit(model: pin.Model, q: np.ndarray, margin: float) -> str | None:
