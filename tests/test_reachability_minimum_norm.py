@@ -12,8 +12,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from acquisition.placement import assumed_base_T_phantom, true_base_T_phantom
 from acquisition.reachability import ReachabilityError, ReachabilityParams, check_path, solve_ik
 from acquisition.robot_model import HOME_Q, RobotModel
+from acquisition.tissue_models import load_tissue_model
+from pipeline.config import load_config
+from pipeline.stages import plan as plan_stage
 
 # base_T_probe of that waypoint (assumed placement of seed 0), rounded; re-orthonormalised below
 _ROWS = np.array([[-0.999384, -0.012936, 0.032615, 0.579119],
@@ -65,3 +69,18 @@ def test_a_pose_no_posture_reaches_within_the_limits_is_still_refused(robot, che
     with pytest.raises(ReachabilityError, match=r"waypoint 0 .*needs joint A\d .*past its limit"):
         check_path(tight, tight.createData(), robot.probe_frame, chest_wall_pose[None], np.zeros(1), HOME_Q,
                    PARAMS)
+
+
+def test_the_breast_default_plan_keeps_the_chest_wall_start_of_its_long_pass():
+    # with the posture term alone its first 5 waypoints (37.5-45.2 mm under the bed) were refused for A6
+    cfg = load_config()
+    assert cfg.plan.normal_radius_m > 0 and cfg.plan.drop_unreachable
+    tissue = load_tissue_model(cfg)
+    rng = np.random.default_rng([cfg.seed, plan_stage._PLACEMENT_STREAM])
+    planned = plan_stage.make_plan(tissue.surface_vertices_m, tissue.surface_faces, cfg.plan,
+                                   assumed_base_T_phantom(cfg.placement, rng),
+                                   true_base_T_phantom=true_base_T_phantom(cfg.placement))
+    kept = plan_stage.drop_unreachable(planned, cfg)
+    # the highest waypoint of the plan (the long pass's first, at the chest wall) is kept, and no pass splits
+    assert kept.phantom_T_probe[:, 2, 3].max() == planned.phantom_T_probe[:, 2, 3].max()
+    assert kept.segment.max() == planned.segment.max()
