@@ -120,7 +120,9 @@ def flange_wrench(base_T_flange: np.ndarray, base_T_phantom: np.ndarray, base_T_
     coordinates, moment about the flange origin (N, N m), shape (6,)."""
     R = base_T_phantom[:3, :3]
     force = R @ state.force_phantom_n
-    torque = R @ state.torque_phantom_nm + np.cross(base_T_probe[:3, 3] - base_T_flange[:3, 3], force)
+    # (probe origin - flange origin) x force, written out: np.cross's general path costs 15 us per call
+    (x, y, z), (fx, fy, fz) = (base_T_probe[:3, 3] - base_T_flange[:3, 3]).tolist(), force.tolist()
+    torque = R @ state.torque_phantom_nm + np.array([y * fz - z * fy, z * fx - x * fz, x * fy - y * fx])
     Rf = base_T_flange[:3, :3].T
     return np.concatenate([Rf @ force, Rf @ torque])
 
