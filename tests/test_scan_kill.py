@@ -20,8 +20,8 @@ from tests.planned_phantom import SHORT_SCAN_TOML, planned_phantom
 def _frames_written(path: Path) -> int:
     try:
         with h5py.File(path, "r", libver="latest", swmr=True) as f:
-            return int(f.attrs.get("n_frames", 0))
-    except OSError:   # not created yet, or not yet in SWMR mode
+            return int(f["rows_written"][0])
+    except (OSError, KeyError):   # not created yet, or not yet in SWMR mode
         return 0
 
 

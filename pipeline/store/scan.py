@@ -10,12 +10,15 @@ Layout::
     /calibration/probe_T_image (4, 4)         pixel (column, row, 0, 1) -> probe metres; attr pixel_spacing_m
     /ground_truth/<name>                      simulation truth; only evaluation reads it (static, or
                                               per frame when declared as a frame field "ground_truth/<name>")
-    @n_frames, @n_control  rows completely written; @complete  True once the writer closed normally
-                           (a killed writer can leave up to a chunk of unwritten rows beyond these)
+    /rows_written (2,) int64  frames and control rows completely written (a killed writer can leave up to
+                              a chunk of unwritten rows beyond these)
+    @n_frames, @n_control     the same, set when the writer closes; @complete  True once it closed normally
 
-:class:`ScanWriter` appends frame by frame in SWMR mode and flushes after each frame, so a crash leaves
-every frame written so far readable (and the control log up to about a second before the last frame);
-:func:`read_scan` reads only the rows counted as written.
+:class:`ScanWriter` appends frame by frame in SWMR mode, flushes after each frame and then rewrites
+/rows_written in place (raw data, no metadata: a count attribute rewritten per frame made each flush
+rewrite the root's object header too), so a crash leaves every frame written so far readable (and the
+control log up to about a second before the last frame); :func:`read_scan` reads only the rows counted
+as written.
 """
 
 from __future__ import annotations
@@ -26,7 +29,6 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-from h5py import h5a
 
 from pipeline import se3, store
 
@@ -197,8 +199,10 @@ class ScanWriter:
         self._n_frames = 0
         self._n_control = 0
         self._n_control_written = 0
+        # one chunk, allocated here: rewriting it never moves it, so a reader sees each count once written
+        rows_written = f.create_dataset("rows_written", data=np.zeros(2, np.int64), chunks=(2,))
+        self._write_rows_written = rows_written.id.write_direct_chunk
         f.swmr_mode = True
-        self._count_attrs = {name: h5a.open(f.id, name.encode()) for name in ("n_frames", "n_control")}
 
     def append_frame(self, values: dict[str, np.ndarray]) -> None:
         """Append one frame; every declared frame field must be given. Flushed before returning."""
@@ -206,10 +210,10 @@ class ScanWriter:
         for name, rows in zip(self._frame_names, self._frame_rows):
             rows.append_row(values[name], write=True)
         self._n_frames += 1
-        self._set_count("n_frames", self._n_frames)
         if self._n_control - self._n_control_written >= CONTROL_BLOCK_ROWS:
             self._write_control()
         self._f.flush()
+        self._set_rows_written()
 
     def append_control(self, values: dict[str, np.ndarray]) -> None:
         """Append one control-rate row (flushed with the next frame)."""
@@ -231,10 +235,9 @@ class ScanWriter:
         self._n_control += k
 
     def _write_control(self) -> None:
-        """Write the control rows appended so far and count them in @n_control."""
+        """Write the control rows appended so far (counted in /rows_written after the next flush)."""
         for name in self._control_names:
             self._datasets["control", name].write()
-        self._set_count("n_control", self._n_control)
         self._n_control_written = self._n_control
 
     def _check(self, group: str, names: tuple, values: dict, row: int) -> None:
@@ -244,8 +247,9 @@ class ScanWriter:
             raise ValueError(f"{self.path}: {group} row {row}: missing fields {sorted(missing)}, "
                              f"undeclared fields {sorted(extra)}")
 
-    def _set_count(self, name: str, value: int) -> None:
-        self._count_attrs[name].write(np.array(value, np.int64))
+    def _set_rows_written(self) -> None:
+        """Count the frames and control rows written so far in /rows_written (after they are flushed)."""
+        self._write_rows_written((0,), np.array([self._n_frames, self._n_control_written], np.int64))
 
     def set_attrs(self, values: dict) -> None:
         """Set root attributes (e.g. why the scan stopped) while writing."""
@@ -258,9 +262,9 @@ class ScanWriter:
             self._write_control()
             for rows in self._datasets.values():
                 rows.trim()
-            for attr in self._count_attrs.values():
-                attr.close()
-            self._f.attrs["complete"] = bool(complete)
+            self._f.flush()
+            self._set_rows_written()
+            self._f.attrs.update(n_frames=self._n_frames, n_control=self._n_control, complete=bool(complete))
             self._f.close()
 
     def __enter__(self) -> "ScanWriter":
@@ -292,13 +296,15 @@ def read_scan(path: str | Path, require_complete: bool = False, with_ground_trut
         for name in REQUIRED_FRAME_FIELDS:
             if f"frames/{name}" not in f:
                 raise store.StoreError(f"{path}: missing frame field /frames/{name}")
-        n = int(f.attrs.get("n_frames", len(f["frames/time"])))
+        if "rows_written" in f:
+            n, m = (int(count) for count in f["rows_written"][()])
+        else:   # written before /rows_written existed: the attributes were the counts
+            n, m = int(f.attrs.get("n_frames", len(f["frames/time"]))), int(f.attrs.get("n_control", 0))
         frames = {}
         for name, ds in f["frames"].items():
             if len(ds) < n:
                 raise store.StoreError(f"{path}: /frames/{name} has {len(ds)} rows but the scan has {n} frames")
             frames[name] = ds[:n]
-        m = int(f.attrs.get("n_control", 0))
         control = {name: ds[:m] for name, ds in f["control"].items()} if "control" in f else {}
         if n == 0:
             raise store.StoreError(f"{path} holds no frames; the scan stopped before its first image")
