@@ -150,10 +150,11 @@ class SaipParams:
       joint is scaled down smoothly. A tank per joint books only its own joint's exchange, so a long scan
       moves energy between them: the spring's torques J^T W do work on the joints moving with them and
       take it from those moving against them, while the total changes only by what the tissue and the
-      damping take. On the breast default job (4 radial diameters, 140 s) that moves 1.4 J out of A4's
-      tank (into A1's and A2's; all seven together lose 0.29 J): from 1 J it ran dry at 72 s and stayed
-      below epsilon for 7.7 s, A4's torque scaled down, the fourth pass 1.1 s longer. That job
-      (data/configs/default.toml) starts them at 2 J, topped at 4 J (lowest then 0.59 J, highest 3.0 J).
+      damping take. On the breast default job with triangle normals (4 radial diameters, 140 s) that
+      moves 1.4 J out of A4's tank (into A1's and A2's; all seven together lose 0.29 J): from 1 J it ran
+      dry at 72 s and stayed below epsilon for 7.7 s, A4's torque scaled down, the fourth pass 1.1 s longer. That job
+      (data/configs/default.toml) starts them at 2 J, topped at 4 J (lowest then 0.59 J, highest 3.0 J;
+      1.31 J lowest with its current smoothed normals and joint-space transits).
     """
 
     control_period_s: float = param(0.005, lo=0.001, hi=0.01, doc="FRI period, s (paper: 200 Hz)")

@@ -210,10 +210,8 @@ class ClosedLoopScan:
             phase = Phase(int(phases[k]))
             if not phantom_shifted and self.faults.phantom_shifted(t):   # a step: checked until it happens
                 phantom_shifted = True
-                shifted = self.faults.phantom_offset(t) @ self.base_T_phantom0
-                if not np.array_equal(shifted, phantom_now):
-                    phantom_now = shifted
-                    session.move_tissue(phantom_now)
+                phantom_now = self.faults.phantom_offset(t) @ self.base_T_phantom0
+                session.move_tissue(phantom_now)
             if phase == Phase.APPROACH and k > 0 and phase < phases[k - 1]:
                 self.servo.reset()  # a new pass of a multi-pass scan starts from its own reference
             measurement = fri.read()
