@@ -37,9 +37,11 @@ through FRI:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
+import pinocchio as pin
 
 from acquisition.robot_model import RobotModel
 from acquisition.spatial_spring import SpatialSpring
@@ -53,7 +55,7 @@ def _saip_law(J, W, V, T, dq, coriolis, gravity, M, q, damping, limit_lo, limit_
     """Steps 2-5 of the module docstring for one period: torques (7,), their tank-routed part (7,),
     lambda, beta and the motion power P_m. J is the probe body Jacobian (6, 7), W the unscaled spring
     wrench (6,), tau_ns the unscaled null-space posture torque (7,) and V their energy, T the kinetic
-    energy."""
+    energy; of M only the diagonal is read."""
     n = dq.shape[0]
     lam = 1.0
     if energy_limit and T + V > max_energy and V > 0.0:                       # eq. 7
@@ -96,31 +98,49 @@ def _measured_velocity(q, q_prev, base_T_desired, dt):
 
 
 @numba.njit(cache=True)
-def _saip_step(q, dq, q_prev, tau_tank, tank, delivered, received, V, W, tau_ns, J, coriolis, gravity, M, T,
-               joint, constants, energy_limit, power_limit, tanks, compensate_gravity):
-    """One controller period after the dynamics and the springs (steps 1-5 of the module docstring).
+def _saip_step(q, dq, books, V, W, tau_ns, J, M_upper, nle, Ag, joint, constants, energy_limit, power_limit, tanks,
+               compensate_gravity):
+    """One controller period from pinocchio's outputs and the springs (steps 1-5 of the module docstring).
 
-    Books the torque held during the last period ``tau_tank`` against the tanks (``tank``, ``delivered``,
-    ``received`` (7,) updated in place) and sets ``q_prev`` to q; then :func:`_saip_law` for the springs'
-    energy V, the spatial spring's wrench W (6,) in the probe frame and the null-space torque tau_ns (7,).
-    ``joint`` (5, 7) holds damping, the limit springs' lower and upper start, dq_max and tau_max;
-    ``constants`` the period, epsilon, the limit stiffness per inertia, Emax, Pmax and the tank cap.
-    Returns tau, its tank-routed part, lambda, beta, P_m and P_c."""
+    ``books`` (5, 7) holds q_prev, the torque held during the last period through the tanks, the tank
+    energies, their cumulative outflow and inflow: the held torque's exchange is booked against the tanks,
+    q_prev set to q, and the new tank-routed torque stored, all in place. From pinocchio: the upper triangle
+    of M ``M_upper`` (7, 7), the nonlinear effects ``nle`` = C dq + g (7,) and the centroidal map ``Ag``
+    (6, 7), with which g(q) = -Ag_linear^T g0, C dq = nle - g and T = 1/2 dq^T M dq are formed as
+    :meth:`acquisition.robot_model.RobotModel.dynamics` forms them (the same operations, so the same bits);
+    J the probe body Jacobian (6, 7); V the springs' energy, W the spatial spring's wrench (6,) in the probe
+    frame, tau_ns the null-space torque (7,). ``joint`` (5, 7) holds damping, the limit springs' lower and
+    upper start, dq_max and tau_max; ``constants`` the period, epsilon, the limit stiffness per inertia,
+    Emax, Pmax, the tank cap and the gravity field (3). Returns tau, T, lambda, beta, P_m and P_c."""
+    n = q.shape[0]
+    q_prev, tau_tank, tank, delivered, received = books[0], books[1], books[2], books[3], books[4]
     dt, eps, limit_k, max_energy, max_power, tank_max = (constants[0], constants[1], constants[2], constants[3],
                                                           constants[4], constants[5])
-    for j in range(q.shape[0]):
+    gravity = np.empty(n)
+    for j in range(n):
+        gravity[j] = -(Ag[0, j] * constants[6] + Ag[1, j] * constants[7] + Ag[2, j] * constants[8])
+    coriolis = nle - gravity
+    kinetic = 0.0
+    for i in range(n):
+        row = 0.0
+        for j in range(n):
+            row += M_upper[min(i, j), max(i, j)] * dq[j]
+        kinetic += dq[i] * row
+    T = 0.5 * kinetic
+    for j in range(n):
         exchanged = tau_tank[j] * (q[j] - q_prev[j])
         delivered[j] += max(exchanged, 0.0)
         received[j] += max(-exchanged, 0.0)
         tank[j] = min(tank[j] - exchanged, tank_max)
         q_prev[j] = q[j]
     tau, tau_tank_new, lam, beta, motion_power = _saip_law(
-        J, W, V, T, dq, coriolis, gravity, M, q, joint[0], joint[1], joint[2], limit_k, tank, eps, joint[3], dt,
-        joint[4], energy_limit, max_energy, power_limit, max_power, tanks, compensate_gravity, tau_ns)
+        J, W, V, T, dq, coriolis, gravity, M_upper, q, joint[0], joint[1], joint[2], limit_k, tank, eps, joint[3],
+        dt, joint[4], energy_limit, max_energy, power_limit, max_power, tanks, compensate_gravity, tau_ns)
+    tau_tank[:] = tau_tank_new
     gravity_power = 0.0
-    for j in range(q.shape[0]):
+    for j in range(n):
         gravity_power += gravity[j] * dq[j]
-    return tau, tau_tank_new, lam, beta, motion_power, motion_power + gravity_power
+    return tau, T, lam, beta, motion_power, motion_power + gravity_power
 
 
 @dataclass(frozen=True)
@@ -197,8 +217,7 @@ class SaipParams:
                                       self.coupling_stiffness_n)
 
 
-@dataclass(frozen=True)
-class SaipState:
+class SaipState(NamedTuple):
     """What the controller computed in one period (logged at control rate).
 
     kinetic_energy_j T, spring_energy_j lambda V, total_energy_j E_tot = T + lambda V,
@@ -238,30 +257,34 @@ class SaipController:
         limit_stiffness_per_inertia = (2 * np.pi * params.joint_limit_frequency_hz) ** 2
         self._joint = np.stack([self.damping, model.q_min + params.joint_limit_margin_rad,
                                 model.q_max - params.joint_limit_margin_rad, model.dq_max, model.tau_max])
-        self._constants = np.array([params.control_period_s, params.tank_threshold_j, limit_stiffness_per_inertia,
-                                    params.max_energy_j, params.max_power_w, params.tank_max_energy_j])
-        self._no_posture_torque = np.zeros(7)
+        self._constants = np.concatenate([[params.control_period_s, params.tank_threshold_j,
+                                           limit_stiffness_per_inertia, params.max_energy_j, params.max_power_w,
+                                           params.tank_max_energy_j], model.model.gravity.linear])
+        self._switches = (params.energy_limit, params.power_limit, params.tanks, params.compensate_gravity)
+        self._zero = np.zeros(7)
         self.state: SaipState | None = None
-        self.tank_energy = np.full(7, params.tank_initial_energy_j)
-        self.energy_delivered = np.zeros(7)   # cumulative tank outflow to the joints, J
-        self.energy_received = np.zeros(7)    # cumulative inflow (before the cap), J
-        self._q_prev: np.ndarray | None = None
-        self._tau_tank = np.zeros(7)
+        # q_prev, the torque held through the tanks, the tank energies, their cumulative outflow to the joints
+        # and inflow (before the cap), J: the step's kernel books them in place
+        self._books = np.zeros((5, 7))
+        self._q_prev, self._tau_tank, self.tank_energy, self.energy_delivered, self.energy_received = self._books
+        self.tank_energy[:] = params.tank_initial_energy_j
+        self._started = False
 
     def reset(self, q: np.ndarray) -> None:
         """Start from rest at measured configuration q (7,), tanks at their initial energy."""
-        self._q_prev = self.model.check_configuration(q).copy()
-        self._tau_tank = np.zeros(7)
-        self.tank_energy = np.full(7, self.params.tank_initial_energy_j)
-        self.energy_delivered = np.zeros(7)
-        self.energy_received = np.zeros(7)
+        self._books[:] = 0.0
+        self._q_prev[:] = self.model.check_configuration(q)
+        self.tank_energy[:] = self.params.tank_initial_energy_j
+        self._started = True
 
     def step(self, q: np.ndarray, base_T_desired: np.ndarray, time_s: float = 0.0,
              q_posture: np.ndarray | None = None) -> np.ndarray:
         """Joint torques (7,) N m to hold for the next period, from measured q (7,) rad and the desired
         probe pose (4, 4); ``q_posture`` (7,) rad the null-space spring's reference posture (None: no
-        null-space spring)."""
-        if self._q_prev is None:
+        null-space spring). The dynamics are pinocchio's passes of :meth:`RobotModel.dynamics`, called here
+        and handed to one compiled kernel with the springs (a third of the step's time went to building
+        the intermediate objects)."""
+        if not self._started:
             raise RuntimeError("SaipController.step before reset(q): call reset with the first measurement")
         p = self.params
         q = np.asarray(q, float)
@@ -270,23 +293,21 @@ class SaipController:
         if not finite:
             raise ValueError("SaipController.step: the measured q or the desired pose contains NaN or inf; "
                              "check the measurement and the reference trajectory")
-        dyn = self.model.dynamics(q, dq)
-        V, W = self.spring.between(base_T_desired, dyn.base_T_probe)
-        tau_ns = self._no_posture_torque
+        m, d, frame = self.model.model, self.model.data, self.model.probe_frame
+        pin.crba(m, d, q, pin.Convention.WORLD)      # M (upper triangle), joint Jacobians, Ag
+        nle = pin.rnea(m, d, q, dq, self._zero)      # C(q, dq) dq + g(q)
+        pin.updateFramePlacement(m, d, frame)
+        base_T_probe = d.oMf[frame].homogeneous
+        J = pin.getFrameJacobian(m, d, frame, pin.LOCAL)
+        V, W = self.spring.between(base_T_desired, base_T_probe)
+        tau_ns = self._zero
         if q_posture is not None and p.nullspace_stiffness_nm_per_rad > 0.0:
-            J = dyn.jacobian
             e = np.asarray(q_posture, float) - q
             e_n = e - np.linalg.pinv(J) @ (J @ e)
             tau_ns = p.nullspace_stiffness_nm_per_rad * e_n
             V += 0.5 * p.nullspace_stiffness_nm_per_rad * float(e_n @ e_n)
-        T = dyn.kinetic_energy
-        tau, self._tau_tank, lam, beta, motion_power, controller_power = _saip_step(
-            q, dq, self._q_prev, self._tau_tank, self.tank_energy, self.energy_delivered, self.energy_received,
-            V, W, tau_ns, dyn.jacobian, dyn.coriolis, dyn.gravity, dyn.M, T, self._joint, self._constants,
-            p.energy_limit, p.power_limit, p.tanks, p.compensate_gravity)
-        self.state = SaipState(
-            time_s=time_s, kinetic_energy_j=T, spring_energy_j=lam * V, total_energy_j=T + lam * V,
-            motion_power_w=motion_power, controller_power_w=controller_power, energy_scale=lam,
-            damping_scale=beta, tank_energy_j=self.tank_energy.copy(), torque_nm=tau, velocity=dq,
-            base_T_probe=dyn.base_T_probe, spring_wrench=lam * W)
+        tau, T, lam, beta, motion_power, controller_power = _saip_step(
+            q, dq, self._books, V, W, tau_ns, J, d.M, nle, d.Ag, self._joint, self._constants, *self._switches)
+        self.state = SaipState(time_s, T, lam * V, T + lam * V, motion_power, controller_power, lam, beta,
+                               self.tank_energy.copy(), tau, dq, base_T_probe, lam * W)
         return tau

@@ -96,6 +96,28 @@ def test_without_limits_it_is_the_plain_impedance_law_and_converges(model):
     assert position_error < 1e-3 and angle_error < np.radians(0.5)
 
 
+def test_step_uses_the_robot_models_dynamics_bit_for_bit(model):
+    """The step calls pinocchio itself and forms M, C dq, g and T in its kernel: the same values as
+    RobotModel.dynamics, so the plain impedance law's torque is theirs and T is identical."""
+    params = SaipParams(energy_limit=False, power_limit=False, tanks=False, compensate_gravity=True,
+                        joint_limit_margin_rad=0.0)
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        controller = SaipController(model, params)
+        q0 = rng.uniform(0.6 * model.q_min, 0.6 * model.q_max)
+        controller.reset(q0)
+        q = q0 + rng.normal(0.0, 2e-3, 7)
+        tau = controller.step(q, model.base_T_probe(q))
+        state = controller.state
+        dyn = model.dynamics(q, state.velocity)
+        assert np.array_equal(state.velocity, (q - q0) / params.control_period_s)
+        assert state.kinetic_energy_j == dyn.kinetic_energy
+        assert np.array_equal(state.base_T_probe, dyn.base_T_probe)
+        damping = np.asarray(params.joint_damping_nms_per_rad)
+        expected = dyn.jacobian.T @ state.spring_wrench - damping * state.velocity + dyn.coriolis + dyn.gravity
+        assert np.allclose(tau, np.clip(expected, -model.tau_max, model.tau_max), rtol=0.0, atol=1e-12)
+
+
 def test_energy_stays_below_emax_through_a_large_step(model):
     params = SaipParams()
     states, qs, controller, qvels = simulate(model, params, lambda t: BIG_STEP, 6.0)
