@@ -9,9 +9,12 @@ node of the dissection tree its front (the node's own unknowns, then the ring of
 its rectangle, which belong to ancestor separators), where each matrix entry lands in which front, and
 every piece of the extend-adds (a run of consecutive rows of one column of a child's update matrix and
 where it lands in its parent's front). A numeric factorisation then only fills fronts and runs two
-dense steps on each: the Cholesky factor of the front's own columns, a numba kernel (right-looking,
-two columns at a time), and the update matrix, by BLAS ``dgemm`` or ``dsyrk`` (SciPy's Cython
-bindings, called from numba).
+dense steps on each: the Cholesky factor of the front's own columns (left-looking by panels of four
+columns) and the update matrix. Their multiply-adds run in one block kernel written as LLVM vector
+code (:func:`_block_product`, a numba intrinsic: LLVM's loop vectoriser does not make it from loops),
+which replaced OpenBLAS: ``dgemm``/``dsyrk`` for the update matrices (~1700 calls, mostly small, each
+with a fixed cost, and ``dgemm`` computing both triangles) and before that ``dpotrf`` + ``dtrsm`` for
+the own columns.
 
 The right-hand side rides along as one extra row at the bottom of every front (the Cholesky factor of
 [[A, b], [b^T, *]] ends in the row (L^-1 b)^T): the forward substitution is done by the same kernels
@@ -19,32 +22,23 @@ and extend-adds as the factorisation, and only the backward substitution runs se
 stored factor columns.
 
 Cost on the confidence maps' 143 x 100 grid (1695 fronts, 32 Mflop per factorisation with the rhs
-row; thread CPU on one AVX-512 core, OpenBLAS 0.3.30): ~3.0 ms to factor, 0.37 ms backward. Zeroing,
-assembly and the extend-adds (~96 000 pieces of 8 values on average) take ~0.6 ms of it, the update
-matrices ~1.7 ms (most of the ~1700 dgemm/dsyrk calls are small, where each costs a fixed 0.2-0.4 us).
-The numba kernel for the own columns replaced LAPACK ``dpotrf`` + BLAS ``dtrsm`` (0.83x the time of
-a whole solve; ``dtrsm`` was slow on the large fronts and each small call paid the fixed cost).
-Measured and not kept: numba kernels for the update matrices (1.5x slower than dgemm), updating by
-four columns at a time or left-looking (slower: LLVM has more slices of one buffer to prove apart
-before it vectorises), merging small fronts into their parents (more flops for fewer fronts),
-dissections chosen by a flop/front-count cost model (up to 8 % fewer flops, no faster).
+row; thread CPU on one AVX-512 core): ~2.3 ms to factor, 0.37 ms backward; of the factorisation, the
+extend-adds (~96 000 pieces of 8 values on average) ~0.55 ms, the update matrices ~0.55 ms, the own
+columns ~0.75 ms (half of it the panels' scalar diagonal blocks and row loops), zeroing and assembly
+~0.25 ms. Measured and not kept: numba loop kernels for the update matrices (4x slower than dgemm),
+merging small fronts into their parents (more flops for fewer fronts), dissections chosen by a
+flop/front-count cost model (up to 8 % fewer flops, no faster).
 """
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
-from pathlib import Path
-
 import numba
 import numpy as np
-import scipy
-from numba.extending import get_cython_function_address
+from llvmlite import ir
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 LEAF_SIZE = 16  # a rectangle of at most this many unknowns is one dense block (measured: 8-32 alike)
-# Update matrices up to this order are computed by dgemm (both triangles), larger ones by dsyrk: on
-# the small fronts OpenBLAS's dgemm small-matrix path beats dsyrk 1.2-2x despite the double flops.
-GEMM_MAX_UPDATE = 96
 # Stencil directions of the conductances (k, row offset, column offset): the edge from (r, c) to
 # (r + dr, c + dc); each edge is stored once, at its lower-right end for k < 3 and lower-left for k = 3.
 DIRECTIONS = ((0, -1, 0), (1, 0, -1), (2, -1, -1), (3, 1, -1))
@@ -52,44 +46,19 @@ _NJIT = dict(cache=True, nogil=True, boundscheck=False, fastmath=True)
 # Workspace offsets and grid indices are unsigned: numba then skips its negative-index wrap-around in
 # the kernels' inner loops (measured: the extend-adds 0.82 -> 0.40 ms, the backward 0.49 -> 0.37 ms).
 _INDEX = np.uint64
-
-
-def _blas(name: str, n_args: int):
-    address = get_cython_function_address("scipy.linalg.cython_blas", name)
-    return ctypes.CFUNCTYPE(None, *([ctypes.c_void_p] * n_args))(address)
-
-
-# Handed to the kernels as arguments (numba cannot cache code that holds ctypes pointers as globals).
-_DSYRK = _blas("dsyrk", 10)
-_DGEMM = _blas("dgemm", 13)
-_CHARS = np.frombuffer(b"LNT", dtype=np.uint8).copy()  # the BLAS option letters, by pointer
-
-
-def _openblas_thread_setter():
-    """``openblas_set_num_threads_local`` (sets the thread count, returns the previous one) of the OpenBLAS
-    behind SciPy's BLAS (the wheels' ``scipy.libs/libscipy_openblas*.so``), or None for another BLAS."""
-    for path in sorted(Path(scipy.__file__).parent.with_name("scipy.libs").glob("libscipy_openblas*.so*")):
-        setter = getattr(ctypes.CDLL(str(path)), "openblas_set_num_threads_local", None)
-        if setter is not None:
-            setter.restype, setter.argtypes = ctypes.c_int, [ctypes.c_int]
-            return setter
-    return None
-
-
-_SET_BLAS_THREADS = _openblas_thread_setter()
-
-
-@contextlib.contextmanager
-def _one_blas_thread():
-    """OpenBLAS on one thread within: the ~1700 BLAS calls of a factorisation are small, and a threaded
-    OpenBLAS spins more than it computes (without OPENBLAS_NUM_THREADS=1, on 2 busy cores: 145 x 100
-    maps 8.9 -> 64 ms, 512 x 512 0.22 -> 1.16 s). Restored after; setting it costs ~1 us."""
-    previous = _SET_BLAS_THREADS(1) if _SET_BLAS_THREADS is not None else None
-    try:
-        yield
-    finally:
-        if previous is not None:
-            _SET_BLAS_THREADS(previous)
+# The block kernel works on vectors of LANES doubles (LLVM vector types: one AVX-512 register, two AVX2
+# ones, four NEON ones); it writes update matrices in blocks of BLOCK_COLUMNS columns by LANES rows, or
+# by 2 LANES rows from order TALL_BLOCK_MIN_UPDATE on, and subtracts the finished own columns from
+# panels of PANEL_COLUMNS (:func:`_factor_four` factors a whole panel). Measured on the 143 x 100 grid:
+# (8 rows, 8 columns) best among 8-24 x 4-8 for the small fronts, 16 x 8 for the large ones; panels
+# of 4 columns 0.78x the time of the whole solve before the kernel, of 8 0.81x, of 2 0.83x.
+LANES = 8
+BLOCK_COLUMNS = 8
+TALL_BLOCK_MIN_UPDATE = 64
+PANEL_COLUMNS = 4
+# The kernels read whole vectors past the last row they use (never stored): the workspace ends in this
+# many spare values so that such reads stay inside it.
+_READ_PAST = 2 * LANES + BLOCK_COLUMNS
 
 
 class NotPositiveDefiniteError(ValueError):
@@ -166,11 +135,9 @@ class GridCholesky:
         self._update_base = update_base.astype(np.int64)
         self._front_index = front_index.astype(_INDEX)
         self._front_start = front_start
-        self._work = np.zeros(int(factor_start[-1]) + max(peak, 1))
+        self._work = np.zeros(int(factor_start[-1]) + max(peak, 1) + _READ_PAST)
         self._local = np.zeros(int(sizes.max()))
         self._values = np.zeros(6 * n)
-        self._ints = np.zeros(3, np.int32)
-        self._doubles = np.zeros(2)
         self.flops = float(np.sum(own_sizes ** 3 / 3 + own_sizes ** 2 * updates + own_sizes * updates ** 2))
 
     def solve(self, diagonal: np.ndarray, conductances: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -189,10 +156,8 @@ class GridCholesky:
         self._values[:n] = np.ravel(diagonal)
         np.negative(np.ravel(conductances), out=self._values[n:5 * n])
         self._values[5 * n:] = np.ravel(rhs)
-        with _one_blas_thread():
-            failed = _factor(self._work, self._values, self._entry_start, self._entry_dst, self._entry_src,
-                             *self._pieces, self._sizes, self._own_sizes, self._factor_start, self._update_base,
-                             self._ints, self._doubles, _CHARS, _DSYRK, _DGEMM)
+        failed = _factor(self._work, self._values, self._entry_start, self._entry_dst, self._entry_src,
+                         *self._pieces, self._sizes, self._own_sizes, self._factor_start, self._update_base)
         if failed >= 0:
             raise NotPositiveDefiniteError(f"matrix is not positive definite (a pivot of dissection node "
                                            f"{failed} is <= 0); check the diagonal and conductances")
@@ -305,63 +270,129 @@ def _add_pieces(work, source, destination, length, first, last):
 
 @numba.njit(**_NJIT)
 def _factor(work, values, entry_start, entry_dst, entry_src, bounds, source, destination, length, sizes,
-            own_sizes, factor_start, update_base, ints, doubles, chars, dsyrk, dgemm):
+            own_sizes, factor_start, update_base):
     """Multifrontal numeric factorisation over the nodes in postorder, the right-hand side's row
     included (so the forward substitution is done too); -1, or the node whose pivot failed.
 
     A node's front is split in two: its first s columns are assembled in place in the factor storage
     and factored there (:func:`_factor_columns`), its trailing block (the update matrix its parent
-    adds) is written from them by dgemm or dsyrk, then the children's contributions to it are added.
+    adds) is written from them (:func:`_write_update`), then the children's contributions to it are added.
     """
-    lower, no, transposed = chars[0:].ctypes, chars[1:].ctypes, chars[2:].ctypes
-    doubles[0], doubles[1] = -1.0, 0.0
     for i in range(len(sizes)):
         f = sizes[i]
         s = own_sizes[i]
         columns = work[factor_start[i]:factor_start[i] + s * f]
-        update = work[update_base[i]:]
         columns[:] = 0.0
         for e in range(entry_start[i], entry_start[i + 1]):
             work[entry_dst[e]] += values[entry_src[e]]
         _add_pieces(work, source, destination, length, bounds[2 * i], bounds[2 * i + 1])
-        if not _factor_columns(columns, s, f):
+        if not _factor_columns(work, factor_start[i], s, f):
             return i
-        below = columns[s:]
-        ints[0], ints[1], ints[2] = s, f, f - s
-        if f - s <= GEMM_MAX_UPDATE:
-            dgemm(no, transposed, ints[2:].ctypes, ints[2:].ctypes, ints[0:].ctypes, doubles[0:].ctypes,
-                  below.ctypes, ints[1:].ctypes, below.ctypes, ints[1:].ctypes, doubles[1:].ctypes, update.ctypes,
-                  ints[2:].ctypes)
-        else:
-            dsyrk(lower, no, ints[2:].ctypes, ints[0:].ctypes, doubles[0:].ctypes, below.ctypes, ints[1:].ctypes,
-                  doubles[1:].ctypes, update.ctypes, ints[2:].ctypes)
+        _write_update(work, factor_start[i] + s, f, update_base[i], f - s, s)
         _add_pieces(work, source, destination, length, bounds[2 * i + 1], bounds[2 * i + 2])
     return -1
 
 
 @numba.njit(**_NJIT)
-def _factor_columns(columns, s, f):
-    """Cholesky-factor the first s columns of an f-row front in place (column-major, lower triangle):
-    [[A11], [A21]] -> [[L11], [L21]] with L11 L11^T = A11 and L21 = A21 L11^-T. Right-looking, two
-    columns at a time: each pair is finished, then subtracted from the later columns in one pass.
-    False if a pivot is not positive (or NaN)."""
-    for j in range(0, s, 2):
-        first = columns[j * f:(j + 1) * f]
-        if not _finish_column(first, j):
+def _write_update(work, below, ld, update, u, s):
+    """The update matrix -B B^T (u x u, column-major, lower triangle and diagonal blocks written) at
+    ``update``, of the u x s block B at ``below`` (leading dimension ``ld``), in blocks of
+    BLOCK_COLUMNS columns by LANES (or 2 LANES, for large u) rows."""
+    tall = u >= TALL_BLOCK_MIN_UPDATE
+    rows = 2 * LANES if tall else LANES
+    for j in range(0, u, BLOCK_COLUMNS):
+        n_columns = min(BLOCK_COLUMNS, u - j)
+        for r in range(j, u, rows):
+            if tall:
+                _tall_block(work, below + r, below + j, ld, s, update + j * u + r, u, min(rows, u - r), n_columns)
+            else:
+                _block(work, below + r, below + j, ld, s, update + j * u + r, u, min(rows, u - r), n_columns)
+
+
+@numba.njit(**_NJIT)
+def _factor_columns(work, start, s, f):
+    """Cholesky-factor the first s columns of the f-row front at ``start`` in place (column-major, lower
+    triangle): [[A11], [A21]] -> [[L11], [L21]] with L11 L11^T = A11 and L21 = A21 L11^-T.
+
+    Left-looking by panels of BLOCK_COLUMNS columns: the finished columns are subtracted from a panel by
+    the block kernel, then the panel is factored right-looking (:func:`_factor_panel`). False if a pivot
+    is not positive (or NaN)."""
+    for j in range(0, s, PANEL_COLUMNS):
+        end = min(j + PANEL_COLUMNS, s)
+        for r in range(j, f, LANES):
+            _subtract_block(work, start + r, start + j, f, j, start + j * f + r, f, min(LANES, f - r), end - j)
+        if not _factor_panel(work[start:start + s * f], j, end, f):
             return False
-        if j + 1 == s:
+    return True
+
+
+@numba.njit(**_NJIT)
+def _factor_panel(columns, first, end, f):
+    """Factor columns first..end - 1 of an f-row front, every earlier column already subtracted from them.
+    Four columns (a whole panel) in one pass over the rows (:func:`_factor_four`); fewer right-looking,
+    two at a time: each pair is finished, then subtracted from the later columns. False if a pivot is not
+    positive (or NaN)."""
+    if end - first == 4:
+        return _factor_four(columns, first, f)
+    for j in range(first, end, 2):
+        one = columns[j * f:(j + 1) * f]
+        if not _finish_column(one, j):
+            return False
+        if j + 1 == end:
             break
-        second = columns[(j + 1) * f:(j + 2) * f]
-        l, dst, src = first[j + 1], second[j + 1:], first[j + 1:]
+        two = columns[(j + 1) * f:(j + 2) * f]
+        l, dst, src = one[j + 1], two[j + 1:], one[j + 1:]
         for r in range(len(dst)):
             dst[r] -= l * src[r]
-        if not _finish_column(second, j + 1):
+        if not _finish_column(two, j + 1):
             return False
-        for k in range(j + 2, s):
-            l0, l1 = first[k], second[k]
-            dst, src0, src1 = columns[k * f + k:(k + 1) * f], first[k:], second[k:]
+        for k in range(j + 2, end):
+            l0, l1 = one[k], two[k]
+            dst, src0, src1 = columns[k * f + k:(k + 1) * f], one[k:], two[k:]
             for r in range(len(dst)):
                 dst[r] -= l0 * src0[r] + l1 * src1[r]
+    return True
+
+
+@numba.njit(**_NJIT)
+def _factor_four(columns, j, f):
+    """Factor columns j..j + 3 of an f-row front (earlier columns already subtracted): the 4 x 4 diagonal
+    block by scalars, then every row below it in one loop (a row's four values by forward substitution)."""
+    c0, c1 = columns[j * f:(j + 1) * f], columns[(j + 1) * f:(j + 2) * f]
+    c2, c3 = columns[(j + 2) * f:(j + 3) * f], columns[(j + 3) * f:(j + 4) * f]
+    if not c0[j] > 0.0:
+        return False
+    d0 = np.sqrt(c0[j])
+    i0 = 1.0 / d0
+    l10, l20, l30 = c0[j + 1] * i0, c0[j + 2] * i0, c0[j + 3] * i0
+    p1 = c1[j + 1] - l10 * l10
+    if not p1 > 0.0:
+        return False
+    d1 = np.sqrt(p1)
+    i1 = 1.0 / d1
+    l21, l31 = (c1[j + 2] - l20 * l10) * i1, (c1[j + 3] - l30 * l10) * i1
+    p2 = c2[j + 2] - l20 * l20 - l21 * l21
+    if not p2 > 0.0:
+        return False
+    d2 = np.sqrt(p2)
+    i2 = 1.0 / d2
+    l32 = (c2[j + 3] - l30 * l20 - l31 * l21) * i2
+    p3 = c3[j + 3] - l30 * l30 - l31 * l31 - l32 * l32
+    if not p3 > 0.0:
+        return False
+    d3 = np.sqrt(p3)
+    i3 = 1.0 / d3
+    c0[j], c0[j + 1], c0[j + 2], c0[j + 3] = d0, l10, l20, l30
+    c1[j + 1], c1[j + 2], c1[j + 3] = d1, l21, l31
+    c2[j + 2], c2[j + 3] = d2, l32
+    c3[j + 3] = d3
+    t0, t1, t2, t3 = c0[j + 4:], c1[j + 4:], c2[j + 4:], c3[j + 4:]
+    for r in range(len(t0)):
+        x0 = t0[r] * i0
+        x1 = (t1[r] - x0 * l10) * i1
+        x2 = (t2[r] - x0 * l20 - x1 * l21) * i2
+        x3 = (t3[r] - x0 * l30 - x1 * l31 - x2 * l32) * i3
+        t0[r], t1[r], t2[r], t3[r] = x0, x1, x2, x3
     return True
 
 
@@ -401,6 +432,84 @@ def _backward(x, work, factor_start, front_index, front_start, sizes, own_sizes,
         own, own_index = local[:s], index[:s]
         for k in range(len(own)):
             x[own_index[k]] = own[k]
+
+
+def _block_product(vectors: int, n_columns: int, subtract: bool):
+    """A numba intrinsic ``block(work, a, b, ld, k, c, ldc, rows, columns)``:
+
+        work[c + j ldc + i] = [work[c + j ldc + i] if subtract else 0] - sum_{p < k} work[a + p ld + i] * work[b + p ld + j]
+
+    for i < rows <= vectors * LANES and j < columns <= BLOCK_COLUMNS (all offsets uint64, in values).
+    The block's vectors * LANES x BLOCK_COLUMNS sums stay in registers as LLVM vectors, one fused
+    multiply-add per vector per column and p; rows past ``rows`` are read (whole vectors) but masked
+    off when stored. LLVM's loop vectoriser does not build this from loops (measured: 4x slower than
+    BLAS dgemm); written as vectors it is 0.6-0.8x the time of OpenBLAS's dgemm on the small fronts and
+    0.65x its dsyrk on the large ones, for the lower triangle alone.
+    """
+
+    @intrinsic
+    def block(typingctx, work, a, b, ld, k, c, ldc, rows, columns):
+        offsets = (a, b, ld, k, c, ldc, rows, columns)
+        if not (isinstance(work, types.Array) and work.dtype == types.float64 and work.ndim == 1 and work.layout == "C"
+                and all(isinstance(t, types.Integer) for t in offsets)):
+            return None
+        signature = types.void(work, *([types.int64] * len(offsets)))  # the offsets converted to int64
+
+        def codegen(context, builder, sig, args):
+            data = context.make_array(sig.args[0])(context, builder, args[0]).data
+            a, b, ld, k, c, ldc, rows, columns = args[1:]
+            i32, i64 = ir.IntType(32), ir.IntType(64)
+            vector = ir.VectorType(ir.DoubleType(), LANES)
+            pointer = vector.as_pointer()
+            mask_type = ir.VectorType(ir.IntType(1), LANES)
+            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vector, [vector] * 3),
+                                                 f"llvm.fma.v{LANES}f64")
+            store = cgutils.get_or_insert_function(
+                builder.module, ir.FunctionType(ir.VoidType(), [vector, pointer, i32, mask_type]),
+                f"llvm.masked.store.v{LANES}f64.p0")
+            zeros = ir.Constant(ir.VectorType(i32, LANES), [0] * LANES)
+
+            def broadcast(value, vector_type):
+                one = builder.insert_element(ir.Constant(vector_type, ir.Undefined), value, ir.Constant(i32, 0))
+                return builder.shuffle_vector(one, ir.Constant(vector_type, ir.Undefined), zeros)
+
+            def at(*offsets):
+                total = offsets[0]
+                for offset in offsets[1:]:
+                    total = builder.add(total, offset)
+                return builder.gep(data, [total])
+
+            sums = [[cgutils.alloca_once_value(builder, ir.Constant(vector, [0.0] * LANES))
+                     for _ in range(n_columns)] for _ in range(vectors)]
+            with cgutils.for_range(builder, k) as loop:
+                step = builder.mul(loop.index, ld)
+                left = [builder.load(builder.bitcast(at(a, step, ir.Constant(i64, m * LANES)), pointer), align=8)
+                        for m in range(vectors)]
+                for j in range(n_columns):
+                    right = broadcast(builder.load(at(b, step, ir.Constant(i64, j))), vector)
+                    for m in range(vectors):
+                        builder.store(builder.call(fma, [left[m], right, builder.load(sums[m][j])]), sums[m][j])
+            lane = ir.Constant(ir.VectorType(i64, LANES), list(range(LANES)))
+            for m in range(vectors):
+                below = builder.sub(rows, ir.Constant(i64, m * LANES))
+                mask = builder.icmp_signed("<", lane, broadcast(below, ir.VectorType(i64, LANES)))
+                for j in range(n_columns):
+                    with builder.if_then(builder.icmp_signed("<", ir.Constant(i64, j), columns)):
+                        target = builder.bitcast(at(c, builder.mul(ir.Constant(i64, j), ldc),
+                                                    ir.Constant(i64, m * LANES)), pointer)
+                        total = builder.load(sums[m][j])
+                        value = builder.fsub(builder.load(target, align=8), total) if subtract else builder.fneg(total)
+                        builder.call(store, [value, target, ir.Constant(i32, 8), mask])
+            return context.get_dummy_value()
+
+        return signature, codegen
+
+    return block
+
+
+_block = _block_product(1, BLOCK_COLUMNS, subtract=False)
+_tall_block = _block_product(2, BLOCK_COLUMNS, subtract=False)
+_subtract_block = _block_product(1, PANEL_COLUMNS, subtract=True)
 
 
 def _place_updates(updates: np.ndarray, children: list) -> tuple[np.ndarray, int]:

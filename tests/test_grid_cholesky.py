@@ -9,8 +9,8 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from acquisition.grid_cholesky import (DIRECTIONS, GEMM_MAX_UPDATE, GridCholesky, NotPositiveDefiniteError,
-                                      _factor_columns)
+from acquisition.grid_cholesky import (_READ_PAST, DIRECTIONS, TALL_BLOCK_MIN_UPDATE, GridCholesky,
+                                      NotPositiveDefiniteError, _factor_columns, _write_update)
 
 
 def sparse_matrix(diagonal: np.ndarray, conductances: np.ndarray) -> sp.csc_matrix:
@@ -60,28 +60,51 @@ def test_refactoring_the_same_layout_gives_each_matrix_its_own_solution():
         assert np.abs(cholesky.solve(diagonal, conductances, rhs) - expected).max() <= 1e-9 * np.abs(expected).max()
 
 
-@pytest.mark.parametrize("own, below", [(1, 0), (1, 3), (2, 1), (3, 4), (6, 9), (7, 2), (24, 31)])
+@pytest.mark.parametrize("own, below", [(1, 0), (1, 3), (2, 1), (3, 4), (4, 0), (4, 5), (5, 3), (6, 9), (7, 2),
+                                        (8, 8), (13, 20), (24, 31), (37, 50)])
 def test_front_columns_factor_like_numpy(own, below):
-    """The own-columns kernel (odd and even column counts: it takes two at a time) against NumPy: the
-    factor columns [L11; L21] of a random SPD front, L11 = chol(A11), L21 = A21 L11^-T."""
+    """The own-columns kernel (panels of four columns, the last one of 1-4) against NumPy: the factor
+    columns [L11; L21] of a random SPD front, L11 = chol(A11), L21 = A21 L11^-T."""
     rng = np.random.default_rng(own * 100 + below)
     f = own + below
     m = rng.standard_normal((f, f))
     front = m @ m.T + f * np.eye(f)
     l11 = np.linalg.cholesky(front[:own, :own])
     l21 = np.linalg.solve(l11, front[:own, own:]).T
-    columns = front[:, :own].T.ravel().copy()  # column-major, f rows per column
-    assert _factor_columns(columns, own, f)
-    factor = columns.reshape(own, f).T
+    start = 5
+    work = np.full(start + own * f + _READ_PAST, np.nan)
+    work[start:start + own * f] = front[:, :own].T.ravel()  # column-major, f rows per column
+    assert _factor_columns(work, start, own, f)
+    factor = work[start:start + own * f].reshape(own, f).T
     np.testing.assert_allclose(np.tril(factor[:own]), l11, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(factor[own:], l21, rtol=1e-12, atol=1e-12)
+    assert np.isnan(work[:start]).all()
 
 
-def test_large_grids_use_both_update_kernels():
-    """(97, 80) above has update matrices both up to GEMM_MAX_UPDATE (dgemm) and beyond it (dsyrk)."""
+@pytest.mark.parametrize("u, s, ld", [(1, 1, 2), (3, 2, 5), (8, 4, 12), (9, 5, 14), (23, 12, 36), (63, 7, 70),
+                                      (64, 16, 81), (77, 33, 111), (150, 100, 251)])
+def test_update_matrix_is_minus_b_b_transposed(u, s, ld):
+    """The update kernel against NumPy: the lower triangle of -B B^T, for orders on both sides of
+    TALL_BLOCK_MIN_UPDATE and not multiples of the block sizes; nothing outside the u x u matrix is
+    written (its masked stores stop at the last row)."""
+    rng = np.random.default_rng(u * s)
+    below, update = 3, 3 + s * ld + 4
+    work = np.full(update + u * u + _READ_PAST + 7, np.nan)
+    work[:update] = rng.standard_normal(update)
+    b = work[below:below + s * ld].reshape(s, ld).T[:u]  # u x s, column-major with leading dimension ld
+    expected = -b @ b.T
+    _write_update(work, below, ld, update, u, s)
+    result = work[update:update + u * u].reshape(u, u).T
+    lower = np.tril_indices(u)
+    np.testing.assert_allclose(result[lower], expected[lower], rtol=1e-13, atol=1e-13)
+    assert np.isnan(work[update + u * u:]).all()
+
+
+def test_large_grids_use_both_update_block_heights():
+    """(97, 80) above has update matrices both below TALL_BLOCK_MIN_UPDATE and from it on."""
     cholesky = GridCholesky((97, 80))
     updates = cholesky._sizes - cholesky._own_sizes
-    assert updates.min() <= GEMM_MAX_UPDATE < updates.max()
+    assert updates.min() < TALL_BLOCK_MIN_UPDATE <= updates.max()
 
 
 def test_an_indefinite_matrix_is_refused():
@@ -101,28 +124,3 @@ def test_an_indefinite_matrix_is_refused():
 def test_an_empty_grid_is_refused():
     with pytest.raises(ValueError, match="at least one row"):
         GridCholesky((0, 5))
-
-
-def test_blas_runs_on_one_thread_during_the_factorisation_and_is_restored_after():
-    """Without OPENBLAS_NUM_THREADS=1 a threaded OpenBLAS spins on the ~1700 small calls; the solve sets
-    SciPy's OpenBLAS to one thread for the factorisation and gives the previous count back."""
-    from acquisition import grid_cholesky
-    assert grid_cholesky._SET_BLAS_THREADS is not None     # SciPy's wheel bundles OpenBLAS here
-    seen = []
-    factor = grid_cholesky._factor
-
-    def spying_factor(*args):
-        seen.append(grid_cholesky._SET_BLAS_THREADS(1))      # returns the count in force, then re-sets 1
-        return factor(*args)
-
-    rng = np.random.default_rng(3)
-    diagonal, conductances = laplacian_system((12, 9), rng)
-    before = grid_cholesky._SET_BLAS_THREADS(3)
-    try:
-        grid_cholesky._factor = spying_factor
-        GridCholesky((12, 9)).solve(diagonal, conductances, rng.standard_normal((12, 9)))
-        assert seen == [1]
-        assert grid_cholesky._SET_BLAS_THREADS(3) == 3         # restored
-    finally:
-        grid_cholesky._factor = factor
-        grid_cholesky._SET_BLAS_THREADS(before)
