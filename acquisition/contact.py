@@ -26,14 +26,13 @@ Force (per point, on the probe):
 - Hunt-Crossley damping: ``f_i = k_i delta_i (1 + 3/2 alpha d(delta_i)/dt)``, never pulling.
 - Coulomb friction (gel-lubricated skin), regularised below ``friction_velocity_m_per_s``.
 
-The wrench acts on the probe body in MuJoCo: :func:`step_with_contact` runs a control period's physics
-steps in one compiled loop, each evaluating the contact and applying its wrench before ``mj_step``
-(MuJoCo's C functions called through their addresses in the library the ``mujoco`` package loaded: the
-same steps as the Python calls, bit for bit, without the Python overhead around a 4 us ``mj_step``; the
-loop lives here, next to the contact evaluation it compiles in, because numba's cache does not notice
-changes to a jitted function in another file). :func:`flange_wrench` reports the wrench as the
-force/torque sensor at the flange would. :func:`scanline_indentation` reduces the per-point penetration to
-one indentation per scan line for the ultrasound simulator.
+The wrench acts on the probe body in MuJoCo: :class:`ContactStepper` runs a control period's physics
+steps in one compiled loop, each evaluating the contact and applying its wrench before ``mj_step``, and
+the wrench's joint-space image after the last (the loop lives here, next to the contact evaluation it
+compiles in, because numba's cache does not notice changes to a jitted function in another file).
+:func:`flange_wrench` reports the wrench as the force/torque sensor at the flange would.
+:func:`scanline_indentation` reduces the per-point penetration to one indentation per scan line for the
+ultrasound simulator.
 """
 
 from __future__ import annotations
@@ -261,6 +260,7 @@ def _mujoco_function(name: str) -> int:
 
 _MJ_STEP = _mujoco_function("mj_step")
 _MJ_OBJECT_VELOCITY = _mujoco_function("mj_objectVelocity")
+_MJ_APPLY_FT = _mujoco_function("mj_applyFT")
 
 
 @intrinsic
@@ -288,6 +288,22 @@ def _mj_body_velocity(typingctx, address, model, data, body, result):
     return types.void(types.uintp, types.uintp, types.uintp, types.intp, types.uintp), codegen
 
 
+@intrinsic
+def _mj_apply_ft(typingctx, address, model, data, wrench, point, body, target):
+    """mj_applyFT(model, data, wrench, wrench + 3, point, body, target) through the function's address: the
+    joint-space image of the force (wrench[:3]) and torque (wrench[3:]) at ``point`` on ``body`` added to
+    ``target``; the arrays as addresses of float64 buffers."""
+    def codegen(context, builder, signature, args):
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        function = builder.inttoptr(args[0], ir.FunctionType(ir.VoidType(), [i64, i64, i64, i64, i64, i32, i64])
+                                    .as_pointer())
+        builder.call(function, [args[1], args[2], args[3], builder.add(args[3], ir.Constant(i64, 24)), args[4],
+                                builder.trunc(args[5], i32), args[6]])
+        return context.get_dummy_value()
+    return types.void(types.uintp, types.uintp, types.uintp, types.uintp, types.uintp, types.intp, types.uintp), \
+        codegen
+
+
 # MuJoCo's warnings of a bad state (NaN, inf or |x| > 1e10 in qpos, qvel, qacc or ctrl): mj_step has then reset
 # the data to the model's initial state (for ctrl: zeroed it) and carried on, printing only to stdout.
 BAD_STATE_WARNINGS = np.array([int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -305,10 +321,16 @@ def new_bad_state_warning(counts, before):
 
 
 @numba.njit(cache=True)
-def _step_with_contact(mj_step, mj_object_velocity, model, data, steps, body, xmat, xpos, xfrc_applied, velocity,
-                       base_R_phantom, base_p_phantom, buffers, warning_counts):
-    """The loop of :func:`step_with_contact`; MuJoCo's xmat, xpos, xfrc_applied and warning counts as numpy
-    views. Returns the steps made and the bad-state warning the last one raised (-1: none)."""
+def _step_with_contact(steps, tau, base_R_phantom, base_p_phantom, tau_ext, velocity, mj_step, mj_object_velocity,
+                       mj_apply_ft, model, data, body, ctrl, xmat, xpos, xfrc_applied, warning_counts, face_points,
+                       nearest, normal, queried_at, clearance, box, coefficients, points, depth, wrench,
+                       tissue_rotation):
+    """The loop of :class:`ContactStepper`: MuJoCo's ctrl, xmat, xpos, xfrc_applied and warning counts as
+    numpy views, the :class:`ContactBuffers` arrays one by one (unboxing the tuple costs a microsecond
+    more). Returns the steps made and the bad-state warning the last one raised (-1: none)."""
+    buffers = ContactBuffers(face_points, nearest, normal, queried_at, clearance, box, coefficients, points, depth,
+                             wrench, tissue_rotation)
+    ctrl[:] = tau
     R = xmat[body].reshape((3, 3))
     p = xpos[body]
     before = warning_counts.copy()
@@ -321,29 +343,44 @@ def _step_with_contact(mj_step, mj_object_velocity, model, data, steps, body, xm
         warning = new_bad_state_warning(warning_counts, before)
         if warning >= 0:
             return k + 1, warning
+    tau_ext[:] = 0.0
+    _mj_apply_ft(mj_apply_ft, model, data, xfrc_applied[body].ctypes.data, p.ctypes.data, body, tau_ext.ctypes.data)
     return steps, -1
 
 
-def step_with_contact(model: mujoco.MjModel, data: mujoco.MjData, steps: int, body: int, velocity: np.ndarray,
-                      base_R_phantom: np.ndarray, base_p_phantom: np.ndarray, buffers: ContactBuffers) -> int:
-    """Up to ``steps`` MuJoCo steps, each after applying the contact wrench to the probe ``body`` at its
-    origin (its centre of mass, so ``xfrc_applied`` is the wrench there); ``velocity`` a (6,) buffer for
-    the probe's (w, v), the tissue at (base_R_phantom (3, 3), base_p_phantom (3,)), C-contiguous float64.
-    Returns the number of steps made: fewer than ``steps`` when the contact needs a nearest-point query
-    (:meth:`TissueContact.requery`) before the next one. Raises :class:`SimulationUnstableError` right
-    after a step in which MuJoCo met a bad state (:data:`BAD_STATE_WARNINGS`).
+class ContactStepper:
+    """MuJoCo steps of ``model`` / ``data``, each after applying the contact wrench of ``buffers`` (a
+    :class:`TissueContact`'s) to the probe ``body`` at its origin (its centre of mass, so ``xfrc_applied`` is
+    the wrench there), in one compiled loop; MuJoCo's addresses and the data's arrays looked up once.
+
+    MuJoCo's C functions are called through their addresses in the library the ``mujoco`` package loaded:
+    the same steps as the Python calls, bit for bit, without the Python overhead around a 3 us ``mj_step``.
 
     A MuJoCo *error* (``mju_error``, e.g. its arena overflowing) inside the loop is no Python exception:
     the Python bindings catch one only around their own calls, so here MuJoCo's default handler prints it
     and ends the process (exit status 1; frames written so far stay readable). The scene's mj_step does not
-    raise one: its contacts are off, so with every joint at a limit it uses 7 kB of its 13.6 MB arena."""
-    start_s = data.time
-    made, warning = _step_with_contact(_MJ_STEP, _MJ_OBJECT_VELOCITY, model._address, data._address, steps, body,
-                                       data.xmat, data.xpos, data.xfrc_applied, velocity, base_R_phantom,
-                                       base_p_phantom, buffers, data.warning.number)
-    if warning >= 0:
-        raise SimulationUnstableError.of(data, warning, start_s + (made - 1) * model.opt.timestep)
-    return made
+    raise one: its contacts are off, so with every joint at a limit it uses 7 kB of its 13.6 MB arena.
+    """
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, body: int, buffers: ContactBuffers):
+        self.model, self.data = model, data
+        self.velocity = np.zeros(6)   # the probe's (w, v) at the last step
+        self._fixed = (self.velocity, _MJ_STEP, _MJ_OBJECT_VELOCITY, _MJ_APPLY_FT, model._address, data._address,
+                       body, data.ctrl, data.xmat, data.xpos, data.xfrc_applied, data.warning.number) + tuple(buffers)
+
+    def __call__(self, steps: int, tau: np.ndarray, base_R_phantom: np.ndarray, base_p_phantom: np.ndarray,
+                 tau_ext: np.ndarray) -> int:
+        """Up to ``steps`` steps holding joint torques ``tau`` (7,) as ctrl, the tissue at (base_R_phantom
+        (3, 3), base_p_phantom (3,)), C-contiguous float64. Returns the number of steps made: fewer than
+        ``steps`` when the contact needs a nearest-point query (:meth:`TissueContact.requery`) before the
+        next one. After the last of ``steps``, ``tau_ext`` (nv,) holds the joint-space image of the wrench
+        applied in it (``mj_applyFT`` at the probe origin). Raises :class:`SimulationUnstableError` right
+        after a step in which MuJoCo met a bad state (:data:`BAD_STATE_WARNINGS`)."""
+        start_s = self.data.time
+        made, warning = _step_with_contact(steps, tau, base_R_phantom, base_p_phantom, tau_ext, *self._fixed)
+        if warning >= 0:
+            raise SimulationUnstableError.of(self.data, warning, start_s + (made - 1) * self.model.opt.timestep)
+        return made
 
 
 class SimulationUnstableError(ValueError):

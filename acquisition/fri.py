@@ -11,7 +11,7 @@ probe-tissue wrench to the probe body every physics step. Its external-torque es
 joint-space image of that wrench; its simulated force/torque sensor at the flange reports the wrench.
 
 With contact, one period's physics steps run in one compiled loop
-(:func:`acquisition.contact.step_with_contact`), which leaves it only when the contact wants a
+(:class:`acquisition.contact.ContactStepper`), which leaves it only when the contact wants a
 nearest-point query. A physics step on a bad state (NaN, inf or a huge value: MuJoCo then silently resets
 the simulation, or zeroes a bad torque) ends :meth:`MujocoRobot.command` with
 :class:`acquisition.contact.SimulationUnstableError`, with or without contact.
@@ -19,19 +19,17 @@ the simulation, or zeroes a bad torque) ends :meth:`MujocoRobot.command` with
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import mujoco
 import numpy as np
 
-from acquisition.contact import (ContactState, SimulationUnstableError, TissueContact, flange_wrench,
-                                 new_bad_state_warning, step_with_contact)
+from acquisition.contact import (ContactState, ContactStepper, SimulationUnstableError, TissueContact,
+                                 flange_wrench, new_bad_state_warning)
 from acquisition.scene import Scene
 
 
-@dataclass(frozen=True)
-class JointMeasurement:
+class JointMeasurement(NamedTuple):
     """One FRI measurement: time (s), q (7,) rad, tau_measured (7,) N m, tau_ext (7,) N m."""
 
     time_s: float
@@ -81,7 +79,9 @@ class MujocoRobot:
         self._contact: ContactState | None = None
         self._contact_pending = False              # the last period's contact state is not built yet
         self._tau_ext = np.zeros(scene.model.nv)   # J^T of the contact wrench (applied at the last step)
-        self._velocity = np.zeros(6)
+        self._step = None if contact is None else ContactStepper(scene.model, scene.data, scene.probe_body,
+                                                                 contact.buffers)
+        self._tissue = (None, None, None)          # base_T_phantom, its rotation and translation (contiguous)
 
     @property
     def contact(self) -> ContactState | None:
@@ -99,14 +99,12 @@ class MujocoRobot:
 
     def read(self) -> JointMeasurement:
         d = self.scene.data
-        return JointMeasurement(time_s=float(d.time), q=d.qpos.copy(), tau_measured=d.actuator_force.copy(),
-                                tau_ext=self._tau_ext.copy())
+        return JointMeasurement(float(d.time), d.qpos.copy(), d.actuator_force.copy(), self._tau_ext.copy())
 
     def command(self, tau: np.ndarray) -> None:
-        m, d, scene = self.scene.model, self.scene.data, self.scene
-        d.ctrl[:] = tau
-        contact = self.contact_model
-        if contact is None:
+        if self._step is None:
+            m, d = self.scene.model, self.scene.data
+            d.ctrl[:] = tau
             start_s, counts = d.time, d.warning.number
             before = counts.copy()
             for k in range(self.steps_per_period):
@@ -115,20 +113,18 @@ class MujocoRobot:
                 if warning >= 0:
                     raise SimulationUnstableError.of(d, warning, start_s + k * m.opt.timestep)
             return
-        body = scene.probe_body
-        base_R_phantom = np.ascontiguousarray(scene.base_T_phantom[:3, :3])
-        base_p_phantom = np.ascontiguousarray(scene.base_T_phantom[:3, 3])
-        done = 0
-        while True:
-            done += step_with_contact(m, d, self.steps_per_period - done, body, self._velocity, base_R_phantom,
-                                      base_p_phantom, contact.buffers)
-            if done == self.steps_per_period:
-                break
-            contact.requery()
+        base_T_phantom, base_R_phantom, base_p_phantom = self._tissue
+        if base_T_phantom is not self.scene.base_T_phantom:   # the scene replaces it when the tissue moves
+            base_T_phantom = self.scene.base_T_phantom
+            base_R_phantom = np.ascontiguousarray(base_T_phantom[:3, :3])
+            base_p_phantom = np.ascontiguousarray(base_T_phantom[:3, 3])
+            self._tissue = base_T_phantom, base_R_phantom, base_p_phantom
+        steps = self.steps_per_period
+        done = self._step(steps, tau, base_R_phantom, base_p_phantom, self._tau_ext)
+        while done < steps:
+            self.contact_model.requery()
+            done += self._step(steps - done, tau, base_R_phantom, base_p_phantom, self._tau_ext)
         self._contact_pending = True
-        self._tau_ext[:] = 0.0
-        wrench = d.xfrc_applied[body]
-        mujoco.mj_applyFT(m, d, wrench[:3], wrench[3:], d.xpos[body], body, self._tau_ext)
 
     def flange_force_torque(self) -> np.ndarray:
         """The flange force/torque sensor: contact (f, m) on the probe in flange coordinates, (6,)."""

@@ -134,7 +134,8 @@ class Scene:
 
     @property
     def base_T_phantom(self) -> np.ndarray:
-        """True tissue pose (4, 4)."""
+        """True tissue pose (4, 4); a new array after every :meth:`set_tissue_pose` (so a user may keep what it
+        derives from it while the array stays the same object)."""
         return self._base_T_phantom
 
     def body_pose(self, body: int) -> np.ndarray:

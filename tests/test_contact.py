@@ -205,8 +205,8 @@ def test_patient_movement_into_the_probe_keeps_the_force_bounded_by_the_energy_l
 
 
 def test_the_compiled_physics_loop_steps_as_mujocos_python_calls_do():
-    # two copies of the pressing scene: one run by MujocoRobot (step_with_contact: mj_objectVelocity and
-    # mj_step called from compiled code), one stepped here through MuJoCo's Python bindings
+    # two copies of the pressing scene: one run by MujocoRobot (ContactStepper: mj_objectVelocity, mj_step and
+    # mj_applyFT called from compiled code), one stepped here through MuJoCo's Python bindings
     model = RobotModel()
     home = model.base_T_probe(HOME_Q)
     base_T_phantom = se3.make(None, [home[0, 3], home[1, 3], home[2, 3] - 0.002])   # the face 2 mm inside
@@ -232,6 +232,9 @@ def test_the_compiled_physics_loop_steps_as_mujocos_python_calls_do():
                                                               velocity[:3], velocity[3:], R, p)
             mujoco.mj_step(m, d)
         assert np.array_equal(scenes[0].data.qpos, d.qpos) and np.array_equal(scenes[0].data.qvel, d.qvel)
+        tau_ext = np.zeros(7)
+        mujoco.mj_applyFT(m, d, d.xfrc_applied[body][:3], d.xfrc_applied[body][3:], d.xpos[body], body, tau_ext)
+        assert np.array_equal(robot.read().tau_ext, tau_ext)
         assert np.array_equal(robot.contact.penetration_m, contacts[1].last_state().penetration_m)
         forces.append(robot.contact.normal_force_n)
     assert max(forces) > 0.5 and scenes[0].data.time == pytest.approx(0.2)

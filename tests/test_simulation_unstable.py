@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from acquisition.contact import SimulationUnstableError, TissueContact, step_with_contact
+from acquisition.contact import ContactStepper, SimulationUnstableError, TissueContact
 from acquisition.fri import MujocoRobot
 from acquisition.robot_model import HOME_Q
 from acquisition.scene import Scene
@@ -48,8 +48,8 @@ def test_the_compiled_loop_stops_at_the_step_where_mujoco_reset_a_bad_state():
     assert by_python.data.warning.number[mujoco.mjtWarning.mjWARN_BADQVEL] == 1
     contact = _far_tissue()
     with pytest.raises(SimulationUnstableError, match=r"t = 2\.000 s: .* in qvel of joint A4; MuJoCo reset"):
-        step_with_contact(compiled.model, compiled.data, 5, compiled.probe_body, np.zeros(6), np.eye(3),
-                          np.zeros(3), contact.buffers)
+        ContactStepper(compiled.model, compiled.data, compiled.probe_body, contact.buffers)(
+            5, compiled.data.ctrl.copy(), np.eye(3), np.zeros(3), np.zeros(7))
     # the same C step, stopped right after it: the state equals the bindings' bit for bit
     for name in ("time", "qpos", "qvel", "qacc"):
         assert np.array_equal(getattr(compiled.data, name), getattr(by_python.data, name)), name

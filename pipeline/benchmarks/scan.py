@@ -15,7 +15,7 @@ the same over the process's CPU time, which other jobs on a shared machine distu
 part; what a shared machine disturbs least), into
 
 - ``physics``: MuJoCo stepping behind the FRI-like interface with the probe-tissue contact wrench every
-  physics step (one compiled loop per control period, :func:`acquisition.contact.step_with_contact`),
+  physics step (one compiled loop per control period, :class:`acquisition.contact.ContactStepper`),
   without the contact's nearest-point queries,
 - ``contact``: the contact's nearest-point queries (open3d),
 - ``saip``: the SAIP controller (pinocchio dynamics, spatial spring, energy/power limits, tanks),
