@@ -19,20 +19,22 @@ import numpy as np
 
 
 @numba.njit(cache=True, error_model="numpy")
-def strain_profile(compliance_per_pa: np.ndarray, n_support: int, du_m: float, indentation_m: float,
+def strain_profile(compliance_per_pa: np.ndarray, thickness_m: np.ndarray, n_support: int, indentation_m: float,
                    max_strain: float, strain: np.ndarray) -> float:
-    """Fill ``strain`` (K,) for a column sampled every ``du_m``; returns the stress in Pa.
+    """Fill ``strain`` (K,) for a column of K layers; returns the stress in Pa.
 
-    ``compliance_per_pa`` (K,) is 1 / E of each sample; samples at and below ``n_support`` are
-    the support and stay unstrained. Strain is capped at ``max_strain`` (the cap, if reached, makes
-    the column take less than the full indentation).
+    Layer i has compliance ``compliance_per_pa[i]`` (1 / E) and thickness ``thickness_m[i]``; layers at
+    and below ``n_support`` are the support and stay unstrained. Strain is capped at ``max_strain``
+    (the cap, if reached, makes the column take less than the full indentation).
     """
-    total = 0.0
-    for k in range(n_support):
-        total += compliance_per_pa[k] * du_m
-    stress = indentation_m / total if (total > 0.0 and indentation_m > 0.0) else 0.0
-    for k in range(strain.shape[0]):
-        strain[k] = min(stress * compliance_per_pa[k], max_strain) if k < n_support else 0.0
+    stress = 0.0
+    if indentation_m > 0.0:   # else no stress, whatever the compliance
+        total = 0.0
+        for i in range(n_support):
+            total += compliance_per_pa[i] * thickness_m[i]
+        stress = indentation_m / total if total > 0.0 else 0.0
+    for i in range(strain.shape[0]):
+        strain[i] = min(stress * compliance_per_pa[i], max_strain) if i < n_support else 0.0
     return stress
 
 
@@ -45,8 +47,8 @@ def column_compression(youngs_modulus_pa: np.ndarray, du_m: float, indentation_m
     if not du_m > 0:
         raise ValueError(f"column sample spacing {du_m} m must be > 0")
     strain = np.empty_like(modulus)
-    stress = strain_profile(1.0 / modulus, len(modulus), float(du_m), float(indentation_m), float(max_strain),
-                            strain)
+    stress = strain_profile(1.0 / modulus, np.full(len(modulus), float(du_m)), len(modulus), float(indentation_m),
+                            float(max_strain), strain)
     return strain, float(stress)
 
 

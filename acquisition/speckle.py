@@ -42,27 +42,33 @@ def cell_hash(ix: np.int64, iy: np.int64, iz: np.int64, seed: np.uint64) -> np.u
     return h
 
 
+def amplitude_gain(occupancy):
+    """Scale of an occupied cell's amplitude that gives unit mean power per cell: sqrt(6 / occupancy)."""
+    return _AMPLITUDE / np.sqrt(occupancy)
+
+
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def scatterer(x: float, y: float, z: float, inv_cell: float, seed: np.uint64, occupancy: float):
+def scatterer(x: float, y: float, z: float, inv_cell: float, seed: np.uint64, occupancy: float, gain: float):
     """Complex amplitude (re, im) of the scatterer in the cell holding phantom point (x, y, z) m.
 
     ``inv_cell`` is 1 / cell side (1/m). A cell is empty (0, 0) with probability 1 - ``occupancy``;
-    occupied cells have amplitude variance 1 / ``occupancy``, so the mean power per cell is 1.
+    occupied cells have amplitude variance 1 / ``occupancy``, so the mean power per cell is 1: ``gain``
+    is ``amplitude_gain(occupancy)`` (passed in, so that callers with few occupancies compute it once).
     """
     h = cell_hash(np.int64(np.floor(x * inv_cell)), np.int64(np.floor(y * inv_cell)),
                   np.int64(np.floor(z * inv_cell)), seed)
     if float((h >> np.uint64(40)) & _BITS) * _SCALE >= occupancy:
         return 0.0, 0.0
-    gain = _AMPLITUDE / np.sqrt(occupancy)
     re = (float(h & _BITS) * _SCALE - 0.5) * gain
     im = (float((h >> np.uint64(20)) & _BITS) * _SCALE - 0.5) * gain
     return re, im
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _field(points: np.ndarray, inv_cell: float, seed: np.uint64, occupancy: float, out: np.ndarray) -> None:
+def _field(points: np.ndarray, inv_cell: float, seed: np.uint64, occupancy: float, gain: float,
+           out: np.ndarray) -> None:
     for n in range(points.shape[0]):
-        re, im = scatterer(points[n, 0], points[n, 1], points[n, 2], inv_cell, seed, occupancy)
+        re, im = scatterer(points[n, 0], points[n, 1], points[n, 2], inv_cell, seed, occupancy, gain)
         out[n] = complex(re, im)
 
 
@@ -74,7 +80,7 @@ def scatterer_field(points_m: np.ndarray, cell_m: float, seed: int, occupancy: f
         raise ValueError(f"scatterer occupancy {occupancy} must be in (0, 1]")
     points = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
     out = np.empty(len(points), dtype=np.complex128)
-    _field(points, 1.0 / cell_m, np.uint64(seed), float(occupancy), out)
+    _field(points, 1.0 / cell_m, np.uint64(seed), float(occupancy), float(amplitude_gain(occupancy)), out)
     return out
 
 

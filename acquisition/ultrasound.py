@@ -41,7 +41,7 @@ from scipy.ndimage import gaussian_filter
 
 from acquisition.compression import strain_profile
 from acquisition.probe import ProbeParams
-from acquisition.speckle import occupancy, scatterer
+from acquisition.speckle import amplitude_gain, occupancy, scatterer
 from acquisition.tissue import LABEL, TISSUE_NAMES, TissueModel
 from acquisition.tissue_properties import TissueProperties, default_tissue_properties, label_table
 from pipeline import se3
@@ -171,14 +171,46 @@ def _add_echo(rf, n, c, amplitude, z, two_k0):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _lens_reverberation(rf, c, r_front, r_back, spacing_m, dz, two_k0):
+def _lens_reverberation(r_front, r_back, spacing_m, dz, two_k0, n_display, rows, echo_re, echo_im):
+    """The lens ringing of a line with the front reflection coefficient ``r_front``: echo e at display
+    sample rows[e] adds (echo_re[e], -echo_im[e]) to the reflectivity."""
     amplitude = r_front
     z = spacing_m
-    depth = rf.shape[0] * dz
+    depth = n_display * dz
+    e = 0
     while z < depth and amplitude > 1e-7:
-        _add_echo(rf, int(z / dz), c, amplitude, z, two_k0)
+        rows[e] = int(z / dz)
+        echo_re[e] = amplitude * math.cos(two_k0 * z)
+        echo_im[e] = amplitude * math.sin(two_k0 * z)
+        e += 1
         amplitude *= r_front * r_back
         z += spacing_m
+
+
+def lens_reverberations(impedance: np.ndarray, lens_impedance_mrayl: float, r_back: float, spacing_m: float,
+                        dz: float, two_k0: float, n_display: int) -> tuple[np.ndarray, np.ndarray]:
+    """The lens ringing of a line by the label in front of the face: the front reflection |Z - Z_lens| /
+    (Z + Z_lens), each echo ``spacing_m`` deeper and ``r_front * r_back`` weaker, down to 1e-7. Per label:
+    the echoes' display samples (L, E) int64 (-1 past the last) and their (re, -im) parts (L, E, 2)."""
+    n_max = int(n_display * dz / spacing_m) + 2
+    rows = np.full((len(impedance), n_max), -1, np.int64)
+    echo = np.zeros((len(impedance), n_max, 2))
+    for lab, z in enumerate(impedance):
+        _lens_reverberation(abs(z - lens_impedance_mrayl) / (z + lens_impedance_mrayl), r_back, spacing_m, dz,
+                            two_k0, n_display, rows[lab], echo[lab, :, 0], echo[lab, :, 1])
+    return rows, echo
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _add_reverberation(rf, c, rows, echo):
+    """Add one label's lens ringing (``lens_reverberations`` rows (E,), echo (E, 2)) to line c."""
+    for e in range(rows.shape[0]):
+        n = rows[e]
+        if n < 0:
+            break
+        if n < rf.shape[0]:
+            rf[n, c, 0] += echo[e, 0]
+            rf[n, c, 1] -= echo[e, 1]
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -205,15 +237,16 @@ def _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n, out
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _add_scatter(rf, c, p, direction, rows, t_m, weight, occupancy_, m, inv_cell, seed, s_re, s_im):
+def _add_scatter(rf, c, p, direction, rows, t_m, weight, occupancy_, gain, m, inv_cell, seed, s_re, s_im):
     """Diffuse scatter of the first ``m`` recorded samples of line c: sample j lies t_m[j] along the beam
-    from the face point p and adds weight[j] times its scatterer to rf[rows[j], c]. The scatterers are
-    drawn in a loop of their own (the compiler vectorises the hash), then added in order."""
+    from the face point p and adds weight[j] times its scatterer (cell occupancy occupancy_[j], amplitude
+    gain gain[j]) to rf[rows[j], c]. The scatterers are drawn in a loop of their own (the compiler
+    vectorises the hash), then added in order."""
     px, py, pz = p[0], p[1], p[2]
     dx, dy, dw = direction[0], direction[1], direction[2]
     for j in range(m):
         t = t_m[j]
-        s_re[j], s_im[j] = scatterer(px + t * dx, py + t * dy, pz + t * dw, inv_cell, seed, occupancy_[j])
+        s_re[j], s_im[j] = scatterer(px + t * dx, py + t * dy, pz + t * dw, inv_cell, seed, occupancy_[j], gain[j])
     for j in range(m):
         n = rows[j]
         rf[n, c, 0] += weight[j] * s_re[j]
@@ -221,85 +254,109 @@ def _add_scatter(rf, c, p, direction, rows, t_m, weight, occupancy_, m, inv_cell
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_step, amplitude, occupancy_,
-                  compliance, points, direction, indentation, gel_gap_m, tolerance_m, dz, n_material,
-                  support_depth_m, max_strain, inv_cell, seed, c0, two_k0, lens_z, lens_spacing_m, lens_back,
-                  rf, coupled, stress, lab_u, comp_u, strain, zd, column, flat, rows, t_m, weight, occupied, s_re,
-                  s_im):
-    """Complex reflectivity (rf: (N, C, 2) real and imaginary parts) of every scan line, before the PSF.
+def _layers(column, n_u, n_support, du, compliance, label, start, thickness, layer_compliance):
+    """Cut the column's first ``n_u`` samples into layers: runs of one label, the support (sample
+    ``n_support`` on) starting a layer of its own. Fills each layer's label, first sample (``start`` has
+    one entry more: the end), thickness (m) and compliance; returns (layers, layers above the support)."""
+    n_layers = 0
+    above_support = 0
+    for k in range(n_u):
+        if k == 0 or column[k] != column[k - 1] or k == n_support:
+            if k == n_support:
+                above_support = n_layers
+            label[n_layers] = column[k]
+            start[n_layers] = k
+            n_layers += 1
+    start[n_layers] = n_u
+    if n_support >= n_u:
+        above_support = n_layers
+    for i in range(n_layers):
+        thickness[i] = (start[i + 1] - start[i]) * du
+        layer_compliance[i] = compliance[label[i]]
+    return n_layers, above_support
 
-    The material column and the display are sampled at the same step ``dz`` (m). The remaining
-    arguments are scratch buffers: lab_u, comp_u, strain, column, flat (n_material,), zd (n_material + 1,),
-    rows, t_m, weight, occupied, s_re, s_im (N,).
+
+@numba.njit(cache=True, error_model="numpy")
+def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_step, amplitude, occupancy_,
+                  scatter_gain, compliance, points, direction, indentation, gel_gap_m, tolerance_m, dz, n_material,
+                  support_depth_m, max_strain, inv_cell, seed, c0, two_k0, lens_rows, lens_echo,
+                  rf, coupled, stress, column, flat, label, start, thickness, layer_compliance, strain, zd,
+                  rows, t_m, weight, occupied, gain_m, s_re, s_im):
+    """Complex reflectivity (rf: (N, C, 2) real and imaginary parts) of every scan line, before the PSF;
+    rf, coupled (C,) and stress (C,) are zero on entry.
+
+    The material column and the display are sampled at the same step ``dz`` (m). ``lens_rows``,
+    ``lens_echo``: each front label's lens ringing (:func:`lens_reverberations`). The remaining arguments
+    are scratch buffers: column, flat (n_material,); label, start, thickness, layer_compliance, strain, zd
+    (n_material + 1,) per layer; rows, t_m, weight, occupied, gain_m, s_re, s_im (N,) per display sample.
     """
     du = dz
     n_display = rf.shape[0]
+    z_last = (n_display - 0.5) * dz   # the deepest display sample
     for c in range(points.shape[0]):
         ind = indentation[c]
         p = points[c]
-        r_air = abs(impedance[AIR] - lens_z) / (impedance[AIR] + lens_z)
         if not ind >= -gel_gap_m:  # also NaN and -inf: no skin within a gel gap
-            coupled[c] = False
-            _lens_reverberation(rf, c, r_air, lens_back, lens_spacing_m, dz, two_k0)
+            _add_reverberation(rf, c, lens_rows[AIR], lens_echo[AIR])
             continue
-        coupled[c] = True
         gap = max(-ind, 0.0)
         delta = max(ind, 0.0)
         t_skin = -ind
         n_u = min(n_material, int((max(support_depth_m, 1.15 * n_display * dz) + delta) / du) + 2)
-        # The material column below the undeformed skin point, and its support.
-        first_tissue = -1
-        n_support = n_u
+        # The material column below the undeformed skin point (sample k: the segment [k du, (k + 1) du)
+        # below it).
         _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n_u, column, flat)
-        for k in range(n_u):
-            lab = column[k]  # sample k is the segment [k du, (k + 1) du) below the skin
-            if lab == AIR:
-                if first_tissue < 0 and k * du <= tolerance_m:
-                    lab = GEL  # a thin gap between the face and the voxelised skin: gel
-                elif first_tissue >= 0 and n_support == n_u:
-                    n_support = k  # the beam leaves the tissue: its far side is the support
-            else:
-                if first_tissue < 0:
-                    first_tissue = k
-                    if delta > 0.0:  # pressed in: the voxelised skin starts at the face, not below it
-                        for kk in range(k):
-                            if kk * du <= tolerance_m:
-                                lab_u[kk] = lab
-                                comp_u[kk] = compliance[lab]
-                if lab == BONE and n_support == n_u:
-                    n_support = k
-            lab_u[k] = lab
-            comp_u[k] = compliance[lab]
-        if first_tissue < 0 or first_tissue * du > tolerance_m:
+        first_tissue = 0
+        while first_tissue < n_u and column[first_tissue] == AIR:
+            first_tissue += 1
+        if first_tissue == n_u or first_tissue * du > tolerance_m:
             # No tissue near the skin point (the contact model's surface and the labels disagree): air.
-            coupled[c] = False
-            _lens_reverberation(rf, c, r_air, lens_back, lens_spacing_m, dz, two_k0)
+            _add_reverberation(rf, c, lens_rows[AIR], lens_echo[AIR])
             continue
-        n_support = min(n_support, int(support_depth_m / du) + 1, n_u)
-        stress[c] = strain_profile(comp_u[:n_u], n_support, du, delta, max_strain, strain[:n_u])
-        # Display depth (what the scanner assumes from the echo time) of each material sample's top.
+        coupled[c] = True
+        # A thin gap between the face and the voxelised skin is gel; pressed in, the voxelised skin starts
+        # at the face, not below it.
+        lead = column[first_tissue] if delta > 0.0 else GEL
+        for k in range(first_tissue):
+            column[k] = lead
+        # The support: where the beam leaves the tissue or meets bone, at most support_depth_m deep.
+        n_support = min(int(support_depth_m / du) + 1, n_u)
+        for k in range(first_tissue, n_support):
+            if column[k] == AIR or column[k] == BONE:
+                n_support = k
+                break
+        n_layers, above_support = _layers(column, n_u, n_support, du, compliance, label, start, thickness,
+                                          layer_compliance)
+        stress[c] = strain_profile(layer_compliance[:n_layers], thickness[:n_layers], above_support, delta,
+                                   max_strain, strain[:n_layers])
+        # Display depth (what the scanner assumes from the echo time) of each layer's top, down to the
+        # first one below the deepest display sample.
         zd[0] = gap * c0 / speed[GEL]
-        for k in range(n_u):
-            zd[k + 1] = zd[k] + (1.0 - strain[k]) * du * c0 / speed[lab_u[k]]
-        front = GEL if gap > 0.0 else lab_u[0]
-        r_front = abs(impedance[front] - lens_z) / (impedance[front] + lens_z)
-        _lens_reverberation(rf, c, r_front, lens_back, lens_spacing_m, dz, two_k0)
+        for i in range(n_layers):
+            zd[i + 1] = zd[i] + (1.0 - strain[i]) * thickness[i] * c0 / speed[label[i]]
+            if zd[i + 1] > z_last:
+                n_layers = i + 1
+                break
+        front = GEL if gap > 0.0 else column[0]
+        _add_reverberation(rf, c, lens_rows[front], lens_echo[front])
         prev = front
         gain = 1.0
-        k = 0
+        i = -1   # the layer of the display sample; -1: the gel gap above the first
+        lab = GEL
+        u0 = 0.0     # material depth below the skin of the layer's top, m
+        scale = 0.0  # material depth per display depth in the layer
         m = 0  # samples that scatter, added after the pass
         for n in range(n_display):
             z = (n + 0.5) * dz
-            if z < zd[0]:
-                lab = GEL
-                u = 0.0
-            else:
-                while k < n_u - 1 and zd[k + 1] <= z:
-                    k += 1
-                if zd[k + 1] <= z:
-                    break  # beyond the sampled column
-                u = (k + (z - zd[k]) / (zd[k + 1] - zd[k])) * du
-                lab = lab_u[k]
+            while i < n_layers and zd[i + 1] <= z:
+                i += 1
+                if i < n_layers:
+                    lab = label[i]
+                    u0 = start[i] * du
+                    scale = thickness[i] / (zd[i + 1] - zd[i])
+            if i == n_layers:
+                break  # beyond the sampled column
+            u = u0 + (z - zd[i]) * scale if i >= 0 else 0.0
             if lab != prev:
                 r = (impedance[lab] - impedance[prev]) / (impedance[lab] + impedance[prev])
                 _add_echo(rf, n, c, gain * r, z, two_k0)
@@ -310,11 +367,12 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
                 t_m[m] = t_skin + u
                 weight[m] = gain * amplitude[lab]
                 occupied[m] = occupancy_[lab]
+                gain_m[m] = scatter_gain[lab]
                 m += 1
             gain *= attenuation_step[lab]
             if gain < 1e-7:
                 break  # -140 dB: below any display
-        _add_scatter(rf, c, p, direction, rows, t_m, weight, occupied, m, inv_cell, seed, s_re, s_im)
+        _add_scatter(rf, c, p, direction, rows, t_m, weight, occupied, gain_m, m, inv_cell, seed, s_re, s_im)
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -384,6 +442,8 @@ class UltrasoundSimulator:
         self.amplitude = label_table(props, "scattering_strength") * 10.0 ** (p.backscatter_db / 20.0)
         self.occupancy = occupancy(label_table(props, "scatterer_density_per_mm3"), p.scatterer_cell_m)
         self.amplitude[self.occupancy <= 0.0] = 0.0
+        with np.errstate(divide="ignore"):   # no scatterers: no amplitude either
+            self.scatter_gain = amplitude_gain(self.occupancy)
         self.compliance = 1.0 / label_table(props, "youngs_modulus_pa")
         self.two_k0 = 2.0 * 2.0 * math.pi * f0 / c0
         self.lens_spacing_m = p.lens_thickness_m * c0 / p.lens_speed_m_s
@@ -397,12 +457,16 @@ class UltrasoundSimulator:
         self.tgc_db = (2.0 * p.tgc_db_cm_mhz * f0 / 1e6 * rows_z * 100.0 + p.gain_db).astype(np.float32)[:, None]
         self.noise_power = np.float32(10.0 ** (p.noise_db / 10.0))
         self.speckle_seed = np.uint64(speckle_seed)
-        n_display = self.n_display
-        self._scratch = (np.zeros(self.n_material, np.uint8), np.zeros(self.n_material),
-                         np.zeros(self.n_material), np.zeros(self.n_material + 1), np.zeros(self.n_material, np.uint8),
-                         np.zeros(self.n_material, np.int64),
+        n_display, n_material = self.n_display, self.n_material
+        self.lens_rows, self.lens_echo = lens_reverberations(self.impedance, p.lens_impedance_mrayl,
+                                                             p.lens_back_reflection, self.lens_spacing_m, self.dz,
+                                                             self.two_k0, n_display)
+        layer = n_material + 1
+        self._scratch = (np.zeros(n_material, np.uint8), np.zeros(n_material, np.int64),
+                         np.zeros(layer, np.uint8), np.zeros(layer, np.int64), np.zeros(layer), np.zeros(layer),
+                         np.zeros(layer), np.zeros(layer + 1),
                          np.zeros(n_display, np.int64), np.zeros(n_display), np.zeros(n_display), np.zeros(n_display),
-                         np.zeros(n_display), np.zeros(n_display))
+                         np.zeros(n_display), np.zeros(n_display), np.zeros(n_display))
 
     def _axial_pulse(self) -> tuple[np.ndarray, np.ndarray]:
         """Analytic Gaussian pulse sampled at the internal step: real and imaginary taps (T, 1) float32."""
@@ -476,11 +540,12 @@ class UltrasoundSimulator:
         coupled = np.zeros(columns, np.bool_)
         stress = np.zeros(columns)
         _reflectivity(self.labels, self.origin, self.inv_spacing, self.speed, self.impedance,
-                      self.attenuation_step, self.amplitude, self.occupancy, self.compliance, points, direction,
+                      self.attenuation_step, self.amplitude, self.occupancy, self.scatter_gain, self.compliance,
+                      points, direction,
                       indentation_m, p.gel_gap_m, self.surface_tolerance_m, self.dz, self.n_material,
                       p.support_depth_m, p.max_strain, 1.0 / p.scatterer_cell_m, self.speckle_seed,
-                      p.assumed_speed_m_s, self.two_k0, p.lens_impedance_mrayl, self.lens_spacing_m, p.lens_back_reflection,
-                      rf, coupled, stress, *self._scratch)
+                      p.assumed_speed_m_s, self.two_k0, self.lens_rows, self.lens_echo, rf, coupled, stress,
+                      *self._scratch)
         image = self.display(self.envelope(rf), rng)
         return SimulatedFrame(image=image, coupled=coupled, indentation_m=indentation_m, stress_pa=stress)
 
