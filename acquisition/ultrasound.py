@@ -214,23 +214,26 @@ def _add_reverberation(rf, c, rows, echo):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n, out, flat):
+def _column_labels(labels, origin, inv_spacing, p, direction, t_skin, sample_depth, n, out, flat):
     """Nearest-voxel labels (air outside the volume) of the material samples k < n below the skin point
-    (sample k at depth (k + 1/2) du below it), into ``out``: all n are looked up before the column logic
-    uses them. The voxel indices are computed in a loop of their own (``flat``, (n,) scratch: the flat
-    index, -1 outside; the compiler vectorises it), then the labels gathered: 3x faster than both at once."""
+    (sample k at depth ``sample_depth[k]`` = (k + 1/2) du below it), into ``out``: all n are looked up
+    before the column logic uses them. The voxel indices are computed in a loop of their own (``flat``,
+    (n,) int32 scratch: the flat index, -1 outside), then the labels gathered: 3x faster than both at once.
+    The indices stay floats until the flat one (exact: below 2**53), which converts to int32 (the volume
+    has fewer than 2**31 voxels): AVX2 converts doubles to int32 lanes, not to int64 (3.3x faster again)."""
     nz, ny, nx = labels.shape
     px, py, pz = p[0], p[1], p[2]
     dx, dy, dw = direction[0], direction[1], direction[2]
     ox, oy, oz = origin[0], origin[1], origin[2]
     sx, sy, sz = inv_spacing[0], inv_spacing[1], inv_spacing[2]
+    fnx, fny, fnz = float(nx), float(ny), float(nz)
     for k in range(n):
-        t = t_skin + (k + 0.5) * du
-        i = math.floor((px + t * dx - ox) * sx + 0.5)
-        j = math.floor((py + t * dy - oy) * sy + 0.5)
-        m = math.floor((pz + t * dw - oz) * sz + 0.5)
-        inside = (i >= 0.0) & (j >= 0.0) & (m >= 0.0) & (i < nx) & (j < ny) & (m < nz)
-        flat[k] = np.int64((m * ny + j) * nx + i) if inside else np.int64(-1)
+        t = t_skin + sample_depth[k]
+        i = np.floor((px + t * dx - ox) * sx + 0.5)
+        j = np.floor((py + t * dy - oy) * sy + 0.5)
+        m = np.floor((pz + t * dw - oz) * sz + 0.5)
+        inside = (i >= 0.0) & (j >= 0.0) & (m >= 0.0) & (i < fnx) & (j < fny) & (m < fnz)
+        flat[k] = np.int32((m * fny + j) * fnx + i if inside else -1.0)
     voxels = labels.reshape(-1)
     for k in range(n):
         out[k] = voxels[flat[k]] if flat[k] >= 0 else AIR
@@ -277,15 +280,16 @@ def _layers(column, n_u, n_support, du, compliance, label, start, thickness, lay
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_step, amplitude, occupancy_,
-                  scatter_gain, compliance, points, direction, indentation, gel_gap_m, tolerance_m, dz, n_material,
-                  support_depth_m, max_strain, inv_cell, seed, c0, two_k0, lens_rows, lens_echo,
+def _reflectivity(labels, origin, inv_spacing, sample_depth, speed, impedance, attenuation_step, amplitude,
+                  occupancy_, scatter_gain, compliance, points, direction, indentation, gel_gap_m, tolerance_m, dz,
+                  n_material, support_depth_m, max_strain, inv_cell, seed, c0, two_k0, lens_rows, lens_echo,
                   rf, coupled, stress, column, flat, label, start, thickness, layer_compliance, strain, zd,
                   rows, t_m, weight, occupied, gain_m, s_re, s_im):
     """Complex reflectivity (rf: (N, C, 2) real and imaginary parts) of every scan line, before the PSF;
     rf, coupled (C,) and stress (C,) are zero on entry.
 
-    The material column and the display are sampled at the same step ``dz`` (m). ``lens_rows``,
+    The material column and the display are sampled at the same step ``dz`` (m); ``sample_depth``
+    (n_material,) is (k + 1/2) dz, material sample k's centre below the skin. ``lens_rows``,
     ``lens_echo``: each front label's lens ringing (:func:`lens_reverberations`). The remaining arguments
     are scratch buffers: column, flat (n_material,); label, start, thickness, layer_compliance, strain, zd
     (n_material + 1,) per layer; rows, t_m, weight, occupied, gain_m, s_re, s_im (N,) per display sample.
@@ -305,7 +309,7 @@ def _reflectivity(labels, origin, inv_spacing, speed, impedance, attenuation_ste
         n_u = min(n_material, int((max(support_depth_m, 1.15 * n_display * dz) + delta) / du) + 2)
         # The material column below the undeformed skin point (sample k: the segment [k du, (k + 1) du)
         # below it).
-        _column_labels(labels, origin, inv_spacing, p, direction, t_skin, du, n_u, column, flat)
+        _column_labels(labels, origin, inv_spacing, p, direction, t_skin, sample_depth, n_u, column, flat)
         first_tissue = 0
         while first_tissue < n_u and column[first_tissue] == AIR:
             first_tissue += 1
@@ -451,6 +455,7 @@ class UltrasoundSimulator:
         # largest indentation (capped at the support depth).
         longest_m = max(p.support_depth_m, 1.15 * self.probe.depth_m) + p.support_depth_m
         self.n_material = int(longest_m / self.dz) + 2
+        self.sample_depth_m = (np.arange(self.n_material) + 0.5) * self.dz   # material sample k's centre, m
         self.axial_re, self.axial_im = self._axial_pulse()
         self.lateral = self._lateral_beam()
         rows_z = self.probe.row_z_m()
@@ -462,7 +467,7 @@ class UltrasoundSimulator:
                                                              p.lens_back_reflection, self.lens_spacing_m, self.dz,
                                                              self.two_k0, n_display)
         layer = n_material + 1
-        self._scratch = (np.zeros(n_material, np.uint8), np.zeros(n_material, np.int64),
+        self._scratch = (np.zeros(n_material, np.uint8), np.zeros(n_material, np.int32),
                          np.zeros(layer, np.uint8), np.zeros(layer, np.int64), np.zeros(layer), np.zeros(layer),
                          np.zeros(layer), np.zeros(layer + 1),
                          np.zeros(n_display, np.int64), np.zeros(n_display), np.zeros(n_display), np.zeros(n_display),
@@ -539,13 +544,12 @@ class UltrasoundSimulator:
         rf = np.zeros((self.n_display, columns, 2), np.float32)
         coupled = np.zeros(columns, np.bool_)
         stress = np.zeros(columns)
-        _reflectivity(self.labels, self.origin, self.inv_spacing, self.speed, self.impedance,
-                      self.attenuation_step, self.amplitude, self.occupancy, self.scatter_gain, self.compliance,
-                      points, direction,
-                      indentation_m, p.gel_gap_m, self.surface_tolerance_m, self.dz, self.n_material,
-                      p.support_depth_m, p.max_strain, 1.0 / p.scatterer_cell_m, self.speckle_seed,
-                      p.assumed_speed_m_s, self.two_k0, self.lens_rows, self.lens_echo, rf, coupled, stress,
-                      *self._scratch)
+        _reflectivity(self.labels, self.origin, self.inv_spacing, self.sample_depth_m, self.speed,
+                      self.impedance, self.attenuation_step, self.amplitude, self.occupancy, self.scatter_gain,
+                      self.compliance, points, direction, indentation_m, p.gel_gap_m, self.surface_tolerance_m,
+                      self.dz, self.n_material, p.support_depth_m, p.max_strain, 1.0 / p.scatterer_cell_m,
+                      self.speckle_seed, p.assumed_speed_m_s, self.two_k0, self.lens_rows, self.lens_echo, rf,
+                      coupled, stress, *self._scratch)
         image = self.display(self.envelope(rf), rng)
         return SimulatedFrame(image=image, coupled=coupled, indentation_m=indentation_m, stress_pa=stress)
 
