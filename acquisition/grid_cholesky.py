@@ -32,6 +32,7 @@ flop/front-count cost model (up to 8 % fewer flops, no faster).
 
 from __future__ import annotations
 
+import llvmlite.binding as llvm
 import numba
 import numpy as np
 from llvmlite import ir
@@ -46,19 +47,27 @@ _NJIT = dict(cache=True, nogil=True, boundscheck=False, fastmath=True)
 # Workspace offsets and grid indices are unsigned: numba then skips its negative-index wrap-around in
 # the kernels' inner loops (measured: the extend-adds 0.82 -> 0.40 ms, the backward 0.49 -> 0.37 ms).
 _INDEX = np.uint64
-# The block kernel works on vectors of LANES doubles (LLVM vector types: one AVX-512 register, two AVX2
-# ones, four NEON ones); it writes update matrices in blocks of BLOCK_COLUMNS columns by LANES rows, or
-# by 2 LANES rows from order TALL_BLOCK_MIN_UPDATE on, and subtracts the finished own columns from
-# panels of PANEL_COLUMNS (:func:`_factor_four` factors a whole panel). Measured on the 143 x 100 grid:
-# (8 rows, 8 columns) best among 8-24 x 4-8 for the small fronts, 16 x 8 for the large ones; panels
-# of 4 columns 0.78x the time of the whole solve before the kernel, of 8 0.81x, of 2 0.83x.
-LANES = 8
-BLOCK_COLUMNS = 8
-TALL_BLOCK_MIN_UPDATE = 64
-PANEL_COLUMNS = 4
+# The block kernel works on vectors of LANES doubles (LLVM vector types): 8 where the CPU has AVX-512
+# (one register), 4 elsewhere (one AVX2 register, two NEON ones). It writes update matrices in blocks of
+# BLOCK_ROWS x BLOCK_COLUMNS, or TALL_BLOCK_ROWS x TALL_BLOCK_COLUMNS from order TALL_BLOCK_MIN_UPDATE on,
+# and subtracts the finished own columns from panels of PANEL_COLUMNS columns, PANEL_ROWS rows at a time
+# (:func:`_factor_four` factors a whole panel); row counts are multiples of LANES. The shapes keep a
+# block's sums in the vector registers (32 with AVX-512, 16 with AVX2). Measured (thread CPU, solve of the
+# 143 x 100 / 510 x 512 grids): on AVX-512, 8 x 8 best among 8-24 x 4-8 for the small fronts, 16 x 8 for
+# the large ones, panels of 4 columns 0.78x the whole solve's time before the kernel, of 8 0.81x, of 2
+# 0.83x; on AVX2 (Zen 3), the AVX-512 shapes with 8 lanes 1.29x / 1.49x the time of 4 lanes with 8 x 4
+# blocks and 8 x 6 tall ones; 12 x 4 or 8 x 6 small blocks and 4 or 12 panel rows within 2 %, 16 x 4
+# tall blocks 1.3x on the large grid.
+TALL_BLOCK_MIN_UPDATE, PANEL_COLUMNS = 64, 4
+if "+avx512f" in (numba.config.CPU_FEATURES or llvm.get_host_cpu_features().flatten()):
+    LANES = 8
+    BLOCK_ROWS, BLOCK_COLUMNS, TALL_BLOCK_ROWS, TALL_BLOCK_COLUMNS, PANEL_ROWS = 8, 8, 16, 8, 8
+else:
+    LANES = 4
+    BLOCK_ROWS, BLOCK_COLUMNS, TALL_BLOCK_ROWS, TALL_BLOCK_COLUMNS, PANEL_ROWS = 8, 4, 8, 6, 8
 # The kernels read whole vectors past the last row they use (never stored): the workspace ends in this
 # many spare values so that such reads stay inside it.
-_READ_PAST = 2 * LANES + BLOCK_COLUMNS
+_READ_PAST = max(TALL_BLOCK_ROWS, BLOCK_ROWS, PANEL_ROWS) + max(TALL_BLOCK_COLUMNS, BLOCK_COLUMNS)
 
 
 class NotPositiveDefiniteError(ValueError):
@@ -296,17 +305,18 @@ def _factor(work, values, entry_start, entry_dst, entry_src, bounds, source, des
 @numba.njit(**_NJIT)
 def _write_update(work, below, ld, update, u, s):
     """The update matrix -B B^T (u x u, column-major, lower triangle and diagonal blocks written) at
-    ``update``, of the u x s block B at ``below`` (leading dimension ``ld``), in blocks of
-    BLOCK_COLUMNS columns by LANES (or 2 LANES, for large u) rows."""
-    tall = u >= TALL_BLOCK_MIN_UPDATE
-    rows = 2 * LANES if tall else LANES
-    for j in range(0, u, BLOCK_COLUMNS):
-        n_columns = min(BLOCK_COLUMNS, u - j)
-        for r in range(j, u, rows):
-            if tall:
-                _tall_block(work, below + r, below + j, ld, s, update + j * u + r, u, min(rows, u - r), n_columns)
-            else:
-                _block(work, below + r, below + j, ld, s, update + j * u + r, u, min(rows, u - r), n_columns)
+    ``update``, of the u x s block B at ``below`` (leading dimension ``ld``), in blocks of BLOCK_ROWS x
+    BLOCK_COLUMNS (TALL_BLOCK_ROWS x TALL_BLOCK_COLUMNS for u >= TALL_BLOCK_MIN_UPDATE)."""
+    if u >= TALL_BLOCK_MIN_UPDATE:
+        for j in range(0, u, TALL_BLOCK_COLUMNS):
+            for r in range(j, u, TALL_BLOCK_ROWS):
+                _tall_block(work, below + r, below + j, ld, s, update + j * u + r, u, min(TALL_BLOCK_ROWS, u - r),
+                            min(TALL_BLOCK_COLUMNS, u - j))
+    else:
+        for j in range(0, u, BLOCK_COLUMNS):
+            for r in range(j, u, BLOCK_ROWS):
+                _block(work, below + r, below + j, ld, s, update + j * u + r, u, min(BLOCK_ROWS, u - r),
+                       min(BLOCK_COLUMNS, u - j))
 
 
 @numba.njit(**_NJIT)
@@ -319,8 +329,8 @@ def _factor_columns(work, start, s, f):
     is not positive (or NaN)."""
     for j in range(0, s, PANEL_COLUMNS):
         end = min(j + PANEL_COLUMNS, s)
-        for r in range(j, f, LANES):
-            _subtract_block(work, start + r, start + j, f, j, start + j * f + r, f, min(LANES, f - r), end - j)
+        for r in range(j, f, PANEL_ROWS):
+            _subtract_block(work, start + r, start + j, f, j, start + j * f + r, f, min(PANEL_ROWS, f - r), end - j)
         if not _factor_panel(work[start:start + s * f], j, end, f):
             return False
     return True
@@ -434,15 +444,15 @@ def _backward(x, work, factor_start, front_index, front_start, sizes, own_sizes,
             x[own_index[k]] = own[k]
 
 
-def _block_product(vectors: int, n_columns: int, subtract: bool):
+def _block_product(lanes: int, n_rows: int, n_columns: int, subtract: bool):
     """A numba intrinsic ``block(work, a, b, ld, k, c, ldc, rows, columns)``:
 
         work[c + j ldc + i] = [work[c + j ldc + i] if subtract else 0] - sum_{p < k} work[a + p ld + i] * work[b + p ld + j]
 
-    for i < rows <= vectors * LANES and j < columns <= BLOCK_COLUMNS (all offsets uint64, in values).
-    The block's vectors * LANES x BLOCK_COLUMNS sums stay in registers as LLVM vectors, one fused
-    multiply-add per vector per column and p; rows past ``rows`` are read (whole vectors) but masked
-    off when stored. LLVM's loop vectoriser does not build this from loops (measured: 4x slower than
+    for i < rows <= n_rows and j < columns <= n_columns (all offsets uint64, in values), n_rows a
+    multiple of ``lanes``. The block's n_rows x n_columns sums stay in registers as LLVM vectors of
+    ``lanes`` doubles, one fused multiply-add per vector per column and p; rows past ``rows`` are read
+    (whole vectors) but masked off when stored. LLVM's loop vectoriser does not build this from loops (measured: 4x slower than
     BLAS dgemm); written as vectors it is 0.6-0.8x the time of OpenBLAS's dgemm on the small fronts and
     0.65x its dsyrk on the large ones, for the lower triangle alone.
     """
@@ -459,15 +469,15 @@ def _block_product(vectors: int, n_columns: int, subtract: bool):
             data = context.make_array(sig.args[0])(context, builder, args[0]).data
             a, b, ld, k, c, ldc, rows, columns = args[1:]
             i32, i64 = ir.IntType(32), ir.IntType(64)
-            vector = ir.VectorType(ir.DoubleType(), LANES)
+            vector = ir.VectorType(ir.DoubleType(), lanes)
             pointer = vector.as_pointer()
-            mask_type = ir.VectorType(ir.IntType(1), LANES)
+            mask_type = ir.VectorType(ir.IntType(1), lanes)
             fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vector, [vector] * 3),
-                                                 f"llvm.fma.v{LANES}f64")
+                                                 f"llvm.fma.v{lanes}f64")
             store = cgutils.get_or_insert_function(
                 builder.module, ir.FunctionType(ir.VoidType(), [vector, pointer, i32, mask_type]),
-                f"llvm.masked.store.v{LANES}f64.p0")
-            zeros = ir.Constant(ir.VectorType(i32, LANES), [0] * LANES)
+                f"llvm.masked.store.v{lanes}f64.p0")
+            zeros = ir.Constant(ir.VectorType(i32, lanes), [0] * lanes)
 
             def broadcast(value, vector_type):
                 one = builder.insert_element(ir.Constant(vector_type, ir.Undefined), value, ir.Constant(i32, 0))
@@ -479,24 +489,25 @@ def _block_product(vectors: int, n_columns: int, subtract: bool):
                     total = builder.add(total, offset)
                 return builder.gep(data, [total])
 
-            sums = [[cgutils.alloca_once_value(builder, ir.Constant(vector, [0.0] * LANES))
+            vectors = n_rows // lanes
+            sums = [[cgutils.alloca_once_value(builder, ir.Constant(vector, [0.0] * lanes))
                      for _ in range(n_columns)] for _ in range(vectors)]
             with cgutils.for_range(builder, k) as loop:
                 step = builder.mul(loop.index, ld)
-                left = [builder.load(builder.bitcast(at(a, step, ir.Constant(i64, m * LANES)), pointer), align=8)
+                left = [builder.load(builder.bitcast(at(a, step, ir.Constant(i64, m * lanes)), pointer), align=8)
                         for m in range(vectors)]
                 for j in range(n_columns):
                     right = broadcast(builder.load(at(b, step, ir.Constant(i64, j))), vector)
                     for m in range(vectors):
                         builder.store(builder.call(fma, [left[m], right, builder.load(sums[m][j])]), sums[m][j])
-            lane = ir.Constant(ir.VectorType(i64, LANES), list(range(LANES)))
+            lane = ir.Constant(ir.VectorType(i64, lanes), list(range(lanes)))
             for m in range(vectors):
-                below = builder.sub(rows, ir.Constant(i64, m * LANES))
-                mask = builder.icmp_signed("<", lane, broadcast(below, ir.VectorType(i64, LANES)))
+                below = builder.sub(rows, ir.Constant(i64, m * lanes))
+                mask = builder.icmp_signed("<", lane, broadcast(below, ir.VectorType(i64, lanes)))
                 for j in range(n_columns):
                     with builder.if_then(builder.icmp_signed("<", ir.Constant(i64, j), columns)):
                         target = builder.bitcast(at(c, builder.mul(ir.Constant(i64, j), ldc),
-                                                    ir.Constant(i64, m * LANES)), pointer)
+                                                    ir.Constant(i64, m * lanes)), pointer)
                         total = builder.load(sums[m][j])
                         value = builder.fsub(builder.load(target, align=8), total) if subtract else builder.fneg(total)
                         builder.call(store, [value, target, ir.Constant(i32, 8), mask])
@@ -507,9 +518,9 @@ def _block_product(vectors: int, n_columns: int, subtract: bool):
     return block
 
 
-_block = _block_product(1, BLOCK_COLUMNS, subtract=False)
-_tall_block = _block_product(2, BLOCK_COLUMNS, subtract=False)
-_subtract_block = _block_product(1, PANEL_COLUMNS, subtract=True)
+_block = _block_product(LANES, BLOCK_ROWS, BLOCK_COLUMNS, subtract=False)
+_tall_block = _block_product(LANES, TALL_BLOCK_ROWS, TALL_BLOCK_COLUMNS, subtract=False)
+_subtract_block = _block_product(LANES, PANEL_ROWS, PANEL_COLUMNS, subtract=True)
 
 
 def _place_updates(updates: np.ndarray, children: list) -> tuple[np.ndarray, int]:

@@ -4,13 +4,14 @@ spanning five decades like the confidence maps' graphs."""
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
 from acquisition.grid_cholesky import (_READ_PAST, DIRECTIONS, TALL_BLOCK_MIN_UPDATE, GridCholesky,
-                                      NotPositiveDefiniteError, _factor_columns, _write_update)
+                                      NotPositiveDefiniteError, _block_product, _factor_columns, _write_update)
 
 
 def sparse_matrix(diagonal: np.ndarray, conductances: np.ndarray) -> sp.csc_matrix:
@@ -98,6 +99,37 @@ def test_update_matrix_is_minus_b_b_transposed(u, s, ld):
     lower = np.tril_indices(u)
     np.testing.assert_allclose(result[lower], expected[lower], rtol=1e-13, atol=1e-13)
     assert np.isnan(work[update + u * u:]).all()
+
+
+@pytest.mark.parametrize("lanes, n_rows, n_columns", [(4, 8, 4), (4, 8, 6), (4, 12, 4), (8, 8, 4), (8, 8, 8),
+                                                     (8, 16, 8)])
+@pytest.mark.parametrize("subtract", [False, True])
+def test_block_kernel_of_either_vector_width(lanes, n_rows, n_columns, subtract):
+    """The block kernel for AVX2's and AVX-512's vector widths (whichever this CPU has, the other one
+    runs legalised by LLVM) against NumPy on full and partial blocks: C = [C] - A B^T, rows and columns
+    past the block's never written."""
+    kernel = _block_product(lanes, n_rows, n_columns, subtract)
+
+    @numba.njit
+    def run(work, a, b, ld, k, c, ldc, rows, columns):
+        kernel(work, a, b, ld, k, c, ldc, rows, columns)
+
+    rng = np.random.default_rng(lanes * n_rows * n_columns + subtract)
+    for rows, columns, k in ((n_rows, n_columns, 5), (n_rows - 1, n_columns, 1), (1, 1, 3), (n_rows - 3, n_columns - 1, 0)):
+        ld, ldc = n_rows + 7, n_rows + 3
+        a, b, c = 2, 2 + n_columns + 1, 2 + ld * k + n_rows + n_columns   # A, B interleaved like a front's columns
+        work = rng.standard_normal(c + ldc * n_columns + n_rows + 8)
+        before = work.copy()
+        left = np.array([work[a + p * ld:a + p * ld + rows] for p in range(k)]).reshape(k, rows).T
+        right = np.array([work[b + p * ld:b + p * ld + columns] for p in range(k)]).reshape(k, columns).T
+        target = np.array([work[c + j * ldc:c + j * ldc + rows] for j in range(columns)]).T
+        expected = (target if subtract else 0.0) - left @ right.T
+        run(work, np.uint64(a), np.uint64(b), ld, k, np.uint64(c), ldc, rows, columns)
+        written = np.zeros(len(work), bool)
+        for j in range(columns):
+            np.testing.assert_allclose(work[c + j * ldc:c + j * ldc + rows], expected[:, j], rtol=1e-13, atol=1e-13)
+            written[c + j * ldc:c + j * ldc + rows] = True
+        assert np.array_equal(work[~written], before[~written])
 
 
 def test_large_grids_use_both_update_block_heights():
