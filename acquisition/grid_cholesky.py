@@ -452,7 +452,8 @@ def _block_product(lanes: int, n_rows: int, n_columns: int, subtract: bool):
     for i < rows <= n_rows and j < columns <= n_columns (all offsets uint64, in values), n_rows a
     multiple of ``lanes``. The block's n_rows x n_columns sums stay in registers as LLVM vectors of
     ``lanes`` doubles, one fused multiply-add per vector per column and p; rows past ``rows`` are read
-    (whole vectors) but masked off when stored. LLVM's loop vectoriser does not build this from loops (measured: 4x slower than
+    (whole vectors) but not stored: whole vectors go out by plain stores, the last partial one by a
+    masked store (on AMD Zen 3 masked stores everywhere made the whole solve 1.16x slower). LLVM's loop vectoriser does not build this from loops (measured: 4x slower than
     BLAS dgemm); written as vectors it is 0.6-0.8x the time of OpenBLAS's dgemm on the small fronts and
     0.65x its dsyrk on the large ones, for the lower triangle alone.
     """
@@ -501,16 +502,26 @@ def _block_product(lanes: int, n_rows: int, n_columns: int, subtract: bool):
                     for m in range(vectors):
                         builder.store(builder.call(fma, [left[m], right, builder.load(sums[m][j])]), sums[m][j])
             lane = ir.Constant(ir.VectorType(i64, lanes), list(range(lanes)))
-            for m in range(vectors):
-                below = builder.sub(rows, ir.Constant(i64, m * lanes))
-                mask = builder.icmp_signed("<", lane, broadcast(below, ir.VectorType(i64, lanes)))
+
+            def write(m, mask):
                 for j in range(n_columns):
                     with builder.if_then(builder.icmp_signed("<", ir.Constant(i64, j), columns)):
                         target = builder.bitcast(at(c, builder.mul(ir.Constant(i64, j), ldc),
                                                     ir.Constant(i64, m * lanes)), pointer)
                         total = builder.load(sums[m][j])
                         value = builder.fsub(builder.load(target, align=8), total) if subtract else builder.fneg(total)
-                        builder.call(store, [value, target, ir.Constant(i32, 8), mask])
+                        if mask is None:
+                            builder.store(value, target, align=8)
+                        else:
+                            builder.call(store, [value, target, ir.Constant(i32, 8), mask])
+
+            for m in range(vectors):   # whole vectors by plain stores, the last rows' by masked ones (slow on AMD)
+                below = builder.sub(rows, ir.Constant(i64, m * lanes))
+                with builder.if_else(builder.icmp_signed(">=", below, ir.Constant(i64, lanes))) as (whole, part):
+                    with whole:
+                        write(m, None)
+                    with part, builder.if_then(builder.icmp_signed(">", below, ir.Constant(i64, 0))):
+                        write(m, builder.icmp_signed("<", lane, broadcast(below, ir.VectorType(i64, lanes))))
             return context.get_dummy_value()
 
         return signature, codegen
