@@ -49,6 +49,8 @@ from pipeline.params import param
 NO_SKIN_M = -1.0
 # Frames are acquired and recorded in these phases (the probe near or on the tissue).
 RECORDED_PHASES = (Phase.DESCEND, Phase.SETTLE, Phase.SCAN, Phase.LIFT)
+_PHASES = tuple(Phase)             # the phase of each value (the loop's sampled phases are ints)
+_NO_ADJUSTMENT = np.eye(4)         # ref_T_adj before SETTLE (read only)
 
 
 @dataclass(frozen=True)
@@ -186,6 +188,8 @@ class ClosedLoopScan:
         image_period = 1.0 / p.image_rate_hz
         ticks = np.arange(0.0, self.trajectory.duration_s + p.final_hold_s + period / 2, period)
         phases, refs, s_ref = self.trajectory.sample(ticks)
+        # per period the loop reads Python floats and Phase members (numpy scalars cost ~0.1 us per operation)
+        tick_list, phase_list = ticks.tolist(), [_PHASES[v] for v in phases.tolist()]
         q_refs = self._postures(ticks, refs, fri.read().q, self.trajectory.transit_postures(ticks))
         limit = np.inf if max_duration_s is None else max_duration_s   # on the robot's clock
         self._stop_reason = "completed"
@@ -205,18 +209,18 @@ class ClosedLoopScan:
         k = 0          # index of the reference (its clock: ticks[k])
         waited = 0     # control periods the reference has waited for the robot
         self._held = False
-        while k < len(ticks) and ticks[k] + waited * period <= limit + 1e-9:
-            t = ticks[k] + waited * period
-            phase = Phase(int(phases[k]))
+        while k < len(tick_list) and tick_list[k] + waited * period <= limit + 1e-9:
+            t = tick_list[k] + waited * period
+            phase = phase_list[k]
             if not phantom_shifted and self.faults.phantom_shifted(t):   # a step: checked until it happens
                 phantom_shifted = True
                 phantom_now = self.faults.phantom_offset(t) @ self.base_T_phantom0
                 session.move_tissue(phantom_now)
-            if phase == Phase.APPROACH and k > 0 and phase < phases[k - 1]:
+            if phase == Phase.APPROACH and k > 0 and phase < phase_list[k - 1]:
                 self.servo.reset()  # a new pass of a multi-pass scan starts from its own reference
             measurement = fri.read()
             base_T_ref = refs[k]
-            ref_T_adj = self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4)
+            ref_T_adj = self.servo.ref_T_adj if phase >= Phase.SETTLE else _NO_ADJUSTMENT
             base_T_vs = base_T_ref @ ref_T_adj
             tau = controller.step(measurement.q, base_T_vs, t, None if q_refs is None else q_refs[k])
             self._held = (phase == Phase.SCAN and self._stop_reason == "completed"
@@ -234,7 +238,8 @@ class ClosedLoopScan:
                               f"from it (scan.min_bed_clearance_m {p.min_bed_clearance_m * 1e3:.1f} mm)")
             if t + 1e-9 >= next_image and phase in RECORDED_PHASES:
                 next_image = next_image + image_period if next_image + image_period > t else t + image_period
-                frame = self._image(t, phase, s_ref[k], measurement.q, base_T_ref, base_T_vs, phantom_now)
+                frame = self._image(t, phase, s_ref[k], controller.state.base_T_probe, base_T_ref, base_T_vs,
+                                    phantom_now)
                 n_frames += 1
                 if on_frame is not None:
                     on_frame(frame)
@@ -248,6 +253,7 @@ class ClosedLoopScan:
                 new_phases, new_refs, _ = exit_.sample(tail)
                 ticks = np.concatenate([ticks[:k + 1], tail - waited * period])
                 phases = np.concatenate([phases[:k + 1], new_phases])
+                tick_list, phase_list = ticks.tolist(), [_PHASES[v] for v in phases.tolist()]
                 refs = np.concatenate([refs[:k + 1], new_refs])
                 s_ref = np.concatenate([s_ref[:k + 1], np.full(len(tail), s_ref[k])])
                 if q_refs is not None:
@@ -305,8 +311,9 @@ class ClosedLoopScan:
             return "robot cannot follow the reference (held too long)"
         return None
 
-    def _image(self, t, phase, s_m, q, base_T_ref, base_T_vs, phantom_now) -> dict:
-        """Acquire, compute features, step the servo and return the frame's fields."""
+    def _image(self, t, phase, s_m, measured, base_T_ref, base_T_vs, phantom_now) -> dict:
+        """Acquire, compute features, step the servo and return the frame's fields; ``measured`` is the probe
+        pose by forward kinematics of the measured joints (the controller's, of this period)."""
         session, p = self.session, self.params
         true_pose = session.true_probe_pose()
         src = self.images.frame(phantom_now, true_pose, session.contact_indentation(), self.rng,
@@ -315,7 +322,6 @@ class ClosedLoopScan:
             self._last_live_t = t
         f = servo_features(src.confidence, self.probe, self.top_rows, self.servo_params.c_set)
         tracking_valid = not self.faults.tracking_lost(t)
-        measured = session.forward_kinematics(q)
         tracked = measured @ tracking_noise(self.rng, p.tracking_noise_m, p.tracking_noise_rad)
         if tracking_valid:
             self._measured_pose = tracked
@@ -332,7 +338,7 @@ class ClosedLoopScan:
             step = self.servo.step(f, dt, ff, tracking_lag=(lag_z, lag_theta))
             dz, dtheta, limited = step.dz_m, step.dtheta_rad, step.limited
         self._last_frame_t = t
-        adj_x, adj_z, adj_theta = planar_parameters(self.servo.ref_T_adj if phase >= Phase.SETTLE else np.eye(4))
+        adj_x, adj_z, adj_theta = planar_parameters(self.servo.ref_T_adj if phase >= Phase.SETTLE else _NO_ADJUSTMENT)
         indentation = src.indentation_m
         frame = {"image": src.image, "confidence": src.confidence, "base_T_probe": tracked, "time": t,
                  "base_T_ref": base_T_ref, "base_T_vs": base_T_vs, "contact_wrench": session.flange_wrench(),
