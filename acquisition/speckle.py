@@ -28,6 +28,7 @@ _OFFSET = np.int64(1 << 40)      # keeps cell indices positive before the unsign
 _BITS = np.uint64(0xFFFFF)       # 20-bit fields of the hash
 _SCALE = 1.0 / float(1 << 20)
 _AMPLITUDE = float(np.sqrt(6.0))  # uniform on [-0.5, 0.5) times sqrt(6): variance 1/2 per component
+CELL_INDEX_LIMIT = 2**31         # the field covers cells with |integer index| below this (int32 indices)
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
@@ -54,13 +55,16 @@ def scatterer(x: float, y: float, z: float, inv_cell: float, seed: np.uint64, oc
     ``inv_cell`` is 1 / cell side (1/m). A cell is empty (0, 0) with probability 1 - ``occupancy``;
     occupied cells have amplitude variance 1 / ``occupancy``, so the mean power per cell is 1: ``gain``
     is ``amplitude_gain(occupancy)`` (passed in, so that callers with few occupancies compute it once).
+    The point must lie within ``CELL_INDEX_LIMIT`` cells of the origin (107 km at 50 um; callers check):
+    the cell indices and the hash's 20-bit fields pass through int32, which AVX2 converts to and from
+    doubles four at a time (int64 one at a time; 0.34 -> 0.25 ms per 58000 scatterers).
     """
-    h = cell_hash(np.int64(np.floor(x * inv_cell)), np.int64(np.floor(y * inv_cell)),
-                  np.int64(np.floor(z * inv_cell)), seed)
-    if float((h >> np.uint64(40)) & _BITS) * _SCALE >= occupancy:
+    h = cell_hash(np.int64(np.int32(np.floor(x * inv_cell))), np.int64(np.int32(np.floor(y * inv_cell))),
+                  np.int64(np.int32(np.floor(z * inv_cell))), seed)
+    if float(np.int32((h >> np.uint64(40)) & _BITS)) * _SCALE >= occupancy:
         return 0.0, 0.0
-    re = (float(h & _BITS) * _SCALE - 0.5) * gain
-    im = (float((h >> np.uint64(20)) & _BITS) * _SCALE - 0.5) * gain
+    re = (float(np.int32(h & _BITS)) * _SCALE - 0.5) * gain
+    im = (float(np.int32((h >> np.uint64(20)) & _BITS)) * _SCALE - 0.5) * gain
     return re, im
 
 
@@ -79,6 +83,10 @@ def scatterer_field(points_m: np.ndarray, cell_m: float, seed: int, occupancy: f
     if not 0.0 < occupancy <= 1.0:
         raise ValueError(f"scatterer occupancy {occupancy} must be in (0, 1]")
     points = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
+    if len(points) and not np.abs(points).max() / cell_m < CELL_INDEX_LIMIT - 1:
+        raise ValueError(f"scatterer points must be finite and within {CELL_INDEX_LIMIT - 1} cells "
+                         f"({(CELL_INDEX_LIMIT - 1) * cell_m:.3g} m) of the origin; express them in a frame "
+                         f"near the tissue")
     out = np.empty(len(points), dtype=np.complex128)
     _field(points, 1.0 / cell_m, np.uint64(seed), float(occupancy), float(amplitude_gain(occupancy)), out)
     return out

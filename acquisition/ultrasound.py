@@ -41,7 +41,7 @@ from scipy.ndimage import gaussian_filter
 
 from acquisition.compression import strain_profile
 from acquisition.probe import ProbeParams
-from acquisition.speckle import amplitude_gain, occupancy, scatterer
+from acquisition.speckle import CELL_INDEX_LIMIT, amplitude_gain, occupancy, scatterer
 from acquisition.tissue import LABEL, TISSUE_NAMES, TissueModel
 from acquisition.tissue_properties import TissueProperties, default_tissue_properties, label_table
 from pipeline import se3
@@ -456,6 +456,13 @@ class UltrasoundSimulator:
         longest_m = max(p.support_depth_m, 1.15 * self.probe.depth_m) + p.support_depth_m
         self.n_material = int(longest_m / self.dz) + 2
         self.sample_depth_m = (np.arange(self.n_material) + 0.5) * self.dz   # material sample k's centre, m
+        # Every point a line scatters from lies within a material column of the tissue volume's box.
+        box_m = np.abs([self.origin, self.origin + np.asarray(self.labels.shape[::-1]) * tissue.spacing_m])
+        reach_m = float(box_m.max()) + self.n_material * self.dz + self.surface_tolerance_m
+        if not reach_m / p.scatterer_cell_m < CELL_INDEX_LIMIT - 1:
+            raise UltrasoundError(f"the tissue lies {reach_m:.3g} m from the phantom origin, beyond the scatterer "
+                                  f"field's {CELL_INDEX_LIMIT - 1} cells of {p.scatterer_cell_m} m; give the tissue "
+                                  f"model an origin near the tissue")
         self.axial_re, self.axial_im = self._axial_pulse()
         self.lateral = self._lateral_beam()
         rows_z = self.probe.row_z_m()

@@ -3,6 +3,9 @@ reverberation, compression. Tested on small labelled blocks built here (controll
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 import pytest
 import trimesh
@@ -313,6 +316,30 @@ def test_contact_model_indentation_overrides_geometry(fat_block):
         fat_block.frame(BASE_T_PHANTOM, pose, np.random.default_rng(0), indentation_m=np.zeros(3))
     with pytest.raises(UltrasoundError, match="base_T_probe"):
         fat_block.frame(BASE_T_PHANTOM, np.full((4, 4), np.nan), np.random.default_rng(0))
+
+
+def test_scatterer_cells_stay_within_int32_indices(fat_block):
+    far = dataclasses.replace(fat_block.tissue, origin_m=np.array([2.0e5, 0.0, 0.0]))   # 200 km: 4e9 cells
+    with pytest.raises(UltrasoundError, match="scatterer field"):
+        UltrasoundSimulator(far, PROBE)
+    with pytest.raises(ValueError, match="within"):
+        scatterer_field(np.array([[0.0, 0.0, 1.1e5]]), 5e-5, seed=0)
+    # Cell indices of either sign up to the limit (2e9 here) hash as the 64-bit integers they are.
+    points = np.array([[-1e-3, 2e-3, -0.07], [-1.0e5, 5.0e4, -3.0e4], [1.0e5, -1.0e5, 7e-5]])
+    mask = 2**64 - 1
+
+    def mix(h: int) -> int:
+        return h ^ (h >> 33)
+
+    expected = []
+    for point in points:
+        ix, iy, iz = (math.floor(v * (1.0 / 5e-5)) for v in point)
+        h = (((ix + 2**40) * 0x9E3779B97F4A7C15) ^ ((iy + 2**40) * 0xC2B2AE3D27D4EB4F)
+             ^ ((iz + 2**40) * 0x165667B19E3779F9) ^ 3) & mask
+        h = mix((mix((mix(h) * 0xFF51AFD7ED558CCD) & mask) * 0xC4CEB9FE1A85EC53) & mask)
+        fields = [((h >> shift) & 0xFFFFF) / 2**20 for shift in (0, 20)]
+        expected.append(complex(*[(f - 0.5) * math.sqrt(6.0) for f in fields]))
+    np.testing.assert_array_equal(scatterer_field(points, 5e-5, seed=3), expected)
 
 
 def test_gel_couples_a_thin_gap_only(fat_block):
