@@ -191,10 +191,13 @@ class ScanTrajectory:
 
     def phase_at(self, t_s: float) -> Phase:
         """The phase at time ``t_s`` (s from the start of the approach)."""
-        for phase in reversed(list(self.durations)):
-            if t_s >= self.starts[phase]:
-                return phase if t_s < self.starts[phase] + self.durations[phase] else Phase(phase + 1)
-        return Phase.APPROACH
+        return Phase(int(self.phases_at(np.array([t_s]))[0]))
+
+    def phases_at(self, times_s: np.ndarray) -> np.ndarray:
+        """The phases (M,) int at ``times_s`` (M,): the last phase started by then (APPROACH before 0, DONE
+        from the end on); a phase of no duration is never current."""
+        ends = np.array([self.starts[phase] for phase in self.durations] + [self.duration_s])
+        return np.maximum(np.searchsorted(ends, times_s, side="right") - 1, 0).astype(np.int64)
 
     def path_pose(self, s_m: float | np.ndarray) -> np.ndarray:
         """Planned pose(s) at arc length(s) ``s_m`` (clamped to the path), shape (M, 4, 4)."""
@@ -216,7 +219,7 @@ class ScanTrajectory:
         Returns phases (M,) int, base_T_ref (M, 4, 4) and arc length s (M,) in m.
         """
         t = np.asarray(times_s, float)
-        phases = np.array([self.phase_at(x) for x in t], dtype=np.int64)
+        phases = self.phases_at(t)
         poses = np.tile(self.base_T_end, (len(t), 1, 1))
         s = np.where(phases >= Phase.SCAN, self.length_m, 0.0)
         segments = {Phase.APPROACH: (self.base_T_start, self.hover), Phase.DESCEND: (self.hover, self.waypoints[0]),
