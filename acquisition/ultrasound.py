@@ -345,37 +345,53 @@ def _reflectivity(labels, origin, inv_spacing, sample_depth, speed, impedance, a
         _add_reverberation(rf, c, lens_rows[front], lens_echo[front])
         prev = front
         gain = 1.0
-        i = -1   # the layer of the display sample; -1: the gel gap above the first
+        i = -1   # the layer of the display samples; -1: the gel gap above the first
         lab = GEL
+        top = 0.0    # display depth of the layer's top, m
         u0 = 0.0     # material depth below the skin of the layer's top, m
-        scale = 0.0  # material depth per display depth in the layer
+        scale = 0.0  # material depth per display depth in the layer (0 in the gap: the skin point)
         m = 0  # samples that scatter, added after the pass
-        for n in range(n_display):
-            z = (n + 0.5) * dz
+        n = 0
+        while n < n_display:   # layer by layer: display samples n <= sample < end
+            z = sample_depth[n]
             while i < n_layers and zd[i + 1] <= z:
                 i += 1
                 if i < n_layers:
                     lab = label[i]
+                    top = zd[i]
                     u0 = start[i] * du
                     scale = thickness[i] / (zd[i + 1] - zd[i])
             if i == n_layers:
                 break  # beyond the sampled column
-            u = u0 + (z - zd[i]) * scale if i >= 0 else 0.0
+            bottom = zd[i + 1]
+            end = n + 1
+            while end < n_display and sample_depth[end] < bottom:
+                end += 1
             if lab != prev:
                 r = (impedance[lab] - impedance[prev]) / (impedance[lab] + impedance[prev])
                 _add_echo(rf, n, c, gain * r, z, two_k0)
                 gain *= 1.0 - r * r
                 prev = lab
-            if amplitude[lab] > 0.0:
-                rows[m] = n
-                t_m[m] = t_skin + u
-                weight[m] = gain * amplitude[lab]
-                occupied[m] = occupancy_[lab]
-                gain_m[m] = scatter_gain[lab]
-                m += 1
-            gain *= attenuation_step[lab]
-            if gain < 1e-7:
-                break  # -140 dB: below any display
+            # The round trip's gain before each sample of the layer, down to -140 dB (below any display).
+            a, att = amplitude[lab], attenuation_step[lab]
+            faded = False
+            for k in range(n, end):
+                weight[m + k - n] = gain * a
+                gain *= att
+                if gain < 1e-7:
+                    end, faded = k + 1, True
+                    break
+            if a > 0.0:   # the layer's samples scatter: recorded for _add_scatter
+                occ, g = occupancy_[lab], scatter_gain[lab]
+                for k in range(n, end):
+                    rows[m] = k
+                    t_m[m] = t_skin + (u0 + (sample_depth[k] - top) * scale)
+                    occupied[m] = occ
+                    gain_m[m] = g
+                    m += 1
+            if faded:
+                break
+            n = end
         _add_scatter(rf, c, p, direction, rows, t_m, weight, occupied, gain_m, m, inv_cell, seed, s_re, s_im)
 
 
