@@ -70,7 +70,9 @@ FIGURES: dict[str, tuple[Figure, ...]] = {
         Figure("mean_confidence", _get("mean_confidence_scan"), {"abs": 0.01}, _CLOSED_LOOP),
         Figure("contact_fraction", _get("contact_fraction_scan"), {"abs": 0.05}, _CLOSED_LOOP + " (a few "
                "frames at the contact edge)"),
-        Figure("force_mean_n", _get("force_mean_scan_n"), {"rel": 0.05}, _CLOSED_LOOP),
+        Figure("force_mean_n", _get("force_mean_scan_n"), {"rel": 0.25}, _CLOSED_LOOP + "; the line loses and "
+               "regains contact half-way, where it moves most (0.337 N on an AVX-512 CPU; 0.381 and 0.394 N on "
+               "AMD Zen 3 from images 48 pixels apart)"),
         Figure("force_max_n", _get("force_max_n"), {"rel": 0.05}, _CLOSED_LOOP),
         Figure("energy_max_j", _get("energy_max_j"), {"rel": 0.02}, "the energy limit caps it at Emax"),
         Figure("power_max_w", _get("power_max_w"), {"rel": 0.02}, "the power limit caps it at Pmax"),
@@ -94,11 +96,11 @@ FIGURES: dict[str, tuple[Figure, ...]] = {
         Figure("contact_points", _get("contact_points"), {"rel": 0.05}, "coupled lines of the scan's frames"),
         Figure("translation_error_mm", _get("pose_error_translation_m", 1e3), {"abs": 0.1}, "ICP on the "
                "scan's contact points; seeded skin sampling"),
-        Figure("rotation_error_deg", _get("pose_error_rotation_rad", _DEG), {"abs": 0.1}, "ICP on the scan's "
-               "contact points"),
+        Figure("rotation_error_deg", _get("pose_error_rotation_rad", _DEG), {"abs": 0.3}, "ICP on the scan's "
+               "contact points; the line fixes one rotation only to ~0.7 deg (0.49-0.66 deg on the CPUs and images of force_mean_n)"),
         Figure("icp_rmse_mm", _get("icp_inlier_rmse_m", 1e3), {"abs": 0.05}, "ICP residual"),
         Figure("lesion_tre_mm", lambda f: 1e3 * f["tre_m"]["lesion"] if "lesion" in f.get("tre_m", {}) else None,
-               {"abs": 0.1}, "follows the pose error"),
+               {"abs": 0.2}, "follows the pose error (0.81-0.92 mm on those)"),
     ),
 }
 
