@@ -453,8 +453,9 @@ def _block_product(lanes: int, n_rows: int, n_columns: int, subtract: bool):
     multiple of ``lanes``. The block's n_rows x n_columns sums stay in registers as LLVM vectors of
     ``lanes`` doubles, one fused multiply-add per vector per column and p; rows past ``rows`` are read
     (whole vectors) but not stored: whole vectors go out by plain stores, the last partial one by a
-    masked store (on AMD Zen 3 masked stores everywhere made the whole solve 1.16x slower). LLVM's loop vectoriser does not build this from loops (measured: 4x slower than
-    BLAS dgemm); written as vectors it is 0.6-0.8x the time of OpenBLAS's dgemm on the small fronts and
+    masked store (on AMD Zen 3 masked stores everywhere made the whole solve 1.16x slower). LLVM's loop
+    vectoriser does not build this from loops (measured: 4x slower than BLAS dgemm); written as vectors
+    it is 0.6-0.8x the time of OpenBLAS's dgemm on the small fronts and
     0.65x its dsyrk on the large ones, for the lower triangle alone.
     """
 

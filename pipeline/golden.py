@@ -97,7 +97,8 @@ FIGURES: dict[str, tuple[Figure, ...]] = {
         Figure("translation_error_mm", _get("pose_error_translation_m", 1e3), {"abs": 0.1}, "ICP on the "
                "scan's contact points; seeded skin sampling"),
         Figure("rotation_error_deg", _get("pose_error_rotation_rad", _DEG), {"abs": 0.3}, "ICP on the scan's "
-               "contact points; the line fixes one rotation only to ~0.7 deg (0.49-0.66 deg on the CPUs and images of force_mean_n)"),
+               "contact points; the line fixes one rotation only to ~0.7 deg (0.49-0.66 deg on the CPUs and "
+               "images of force_mean_n)"),
         Figure("icp_rmse_mm", _get("icp_inlier_rmse_m", 1e3), {"abs": 0.05}, "ICP residual"),
         Figure("lesion_tre_mm", lambda f: 1e3 * f["tre_m"]["lesion"] if "lesion" in f.get("tre_m", {}) else None,
                {"abs": 0.2}, "follows the pose error (0.81-0.92 mm on those)"),

@@ -115,7 +115,8 @@ def test_block_kernel_of_either_vector_width(lanes, n_rows, n_columns, subtract)
         kernel(work, a, b, ld, k, c, ldc, rows, columns)
 
     rng = np.random.default_rng(lanes * n_rows * n_columns + subtract)
-    for rows, columns, k in ((n_rows, n_columns, 5), (n_rows - 1, n_columns, 1), (1, 1, 3), (n_rows - 3, n_columns - 1, 0)):
+    for rows, columns, k in ((n_rows, n_columns, 5), (n_rows - 1, n_columns, 1), (1, 1, 3),
+                             (n_rows - 3, n_columns - 1, 0)):
         ld, ldc = n_rows + 7, n_rows + 3
         a, b, c = 2, 2 + n_columns + 1, 2 + ld * k + n_rows + n_columns   # A, B interleaved like a front's columns
         work = rng.standard_normal(c + ldc * n_columns + n_rows + 8)
