@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import h5py
 import numpy as np
 import pytest
 
 from acquisition.probe import ProbeParams
 from pipeline import store
-from pipeline.store.scan import ScanWriter, read_scan
+from pipeline.store.scan import CONTROL_BLOCK_ROWS, FRAME_BLOCK, ScanWriter, read_scan
 
 
 def _writer(path, **kw):
@@ -73,19 +75,48 @@ def test_scan_round_trip_and_ground_truth(tmp_path):
         assert f["ground_truth/base_T_probe"].shape == (5, 4, 4)
 
 
+def test_frames_and_control_blocks_beyond_the_preallocated_chunks_read_back_exactly(tmp_path):
+    path = tmp_path / "scan.h5"
+    rng = np.random.default_rng(0)
+    n = 2 * FRAME_BLOCK + 3
+    frames = [dict(_frame(i), confidence=rng.random((145, 100), np.float32)) for i in range(n)]
+    sizes = rng.integers(1, 60, n)   # control blocks crossing chunks (73 rows of q) and allocation blocks
+    q = rng.normal(size=(int(sizes.sum()), 7))
+    assert len(q) > 2 * CONTROL_BLOCK_ROWS
+    with _writer(path) as w:
+        done = 0
+        for frame, k in zip(frames, sizes):
+            w.append_control_rows({"q": q[done:done + k]})
+            done += k
+            w.append_frame(frame)
+    scan = read_scan(path)
+    assert scan.n_frames == n
+    assert np.array_equal(scan.frames["confidence"], np.stack([f["confidence"] for f in frames]))
+    assert np.array_equal(scan.images[:, 0, 0], np.arange(n, dtype=np.uint8))
+    assert np.array_equal(scan.frames["time"], np.arange(n) / 24)
+    assert np.array_equal(scan.control["q"], q)
+
+
 def test_unfinished_scan_reads_written_frames_and_refuses_overwrite(tmp_path):
     path = tmp_path / "scan.h5"
-    w = _writer(path)
-    for i in range(3):
-        w.append_frame(_frame(i))
-    # the process dies half-way through a frame: its image is written but not counted, and the
-    # datasets extend beyond n_frames (they grow a chunk at a time); those rows are ignored
-    w._datasets["frames", "image"].append(np.full((1, 145, 100), 9, np.uint8))
-    w._f.flush()
-    w._f.close()
-    with h5py.File(path, "r") as f:
-        assert len(f["frames/image"]) > 3 and len(f["frames/time"]) > 3
+    pid = os.fork()
+    if pid == 0:   # a writer process that dies half-way through its fourth frame, closing nothing
+        code = 1
+        try:
+            w = _writer(path)
+            for i in range(3):
+                w.append_control({"q": np.full(7, i)})
+                w.append_frame(_frame(i))
+            w._datasets["frames", "image"].put(3, np.full((145, 100), 9, np.uint8))
+            code = 0
+        finally:
+            os._exit(code)
+    assert os.waitpid(pid, 0)[1] == 0
+    # the datasets extend beyond n_frames (chunks are allocated ahead); those rows are ignored
+    with h5py.File(path, "r", libver="latest", swmr=True) as f:
+        assert len(f["frames/image"]) > 3 and len(f["frames/time"]) > 3 and f["frames/image"][3].max() == 9
     scan = read_scan(path)
+    assert scan.images[2].max() == 2 and scan.control["q"][:, 0].tolist() == [0, 1, 2]
     assert not scan.complete and scan.n_frames == 3
     with pytest.raises(store.StoreError, match="unfinished scan"):
         read_scan(path, require_complete=True)
@@ -103,9 +134,15 @@ def test_scan_field_errors_name_the_field(tmp_path):
             frame = _frame(0)
             del frame["confidence"]
             w.append_frame(frame)
+        misshaped = _frame(1)
+        misshaped["confidence"] = np.ones((10, 10), np.float32)   # refused after the fields before it
+        with pytest.raises(ValueError, match="reshape"):
+            w.append_frame(misshaped)
         bad = _frame(1)
         bad["base_T_probe"] = np.diag([2.0, 1, 1, 1])
         w.append_frame(bad)
+    with h5py.File(path, "r") as f:
+        assert len(f["frames/image"]) == 1   # the refused frame left no row
     with pytest.raises(store.StoreError, match="not rigid"):
         read_scan(path)
     empty = tmp_path / "empty.h5"

@@ -10,20 +10,26 @@ Layout::
     /calibration/probe_T_image (4, 4)         pixel (column, row, 0, 1) -> probe metres; attr pixel_spacing_m
     /ground_truth/<name>                      simulation truth; only evaluation reads it (static, or
                                               per frame when declared as a frame field "ground_truth/<name>")
-    /rows_written (2,) int64  frames and control rows completely written (a killed writer can leave up to
-                              a chunk of unwritten rows beyond these)
+    /rows_written (2,) int64  frames and control rows completely written (a killed writer leaves the rest
+                              of the chunks allocated ahead beyond these: zeros, or a row half written)
     @n_frames, @n_control     the same, set when the writer closes; @complete  True once it closed normally
 
-:class:`ScanWriter` appends frame by frame in SWMR mode, flushes after each frame and then rewrites
-/rows_written in place (raw data, no metadata: a count attribute rewritten per frame made each flush
-rewrite the root's object header too), so a crash leaves every frame written so far readable (and the
-control log up to about a second before the last frame); :func:`read_scan` reads only the rows counted
-as written.
+:class:`ScanWriter` appends in SWMR mode. The chunks of the next :data:`FRAME_BLOCK` frames (and
+:data:`CONTROL_BLOCK_ROWS` control rows) are allocated ahead through HDF5 and the file flushed, so its
+metadata (chunk index, extents) already holds them; each row is then stored straight into its chunk
+through a memory map of the file, and /rows_written rewritten in place after it (one ``os.pwrite``). A
+process killed after :meth:`ScanWriter.append_frame` returned leaves that frame and every control row
+appended before it in the file (the kernel's page cache holds what the memory map stored; only a crash
+of the machine itself could lose it, as it could a flushed HDF5 write); :func:`read_scan` reads only the
+rows counted as written. A concurrent SWMR reader that refreshes its datasets (or opens the file anew)
+sees each frame as soon as it is counted.
 """
 
 from __future__ import annotations
 
 import json
+import mmap
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,15 +40,18 @@ from pipeline import se3, store
 
 KIND, VERSION = "scan", 1
 REQUIRED_FRAME_FIELDS = ("image", "base_T_probe", "time")
-# Chunks hold up to this many bytes (at most 256 rows, at least one): every append rewrites its chunk, so
-# small chunks keep the per-frame writing small (in the scan loop, where the cache is cold, 4 kB against
-# 64 kB chunks: 13.1 -> 10.3 ms per simulated second; read_scan of 801 frames 45 -> 50 ms). Images and
-# confidence maps are stored raw: gzip level 1 made a 145 x 100 image 7.9 kB instead of 14.5 kB for 0.15 ms
-# per frame, a sixth of the writing, and the raw float32 confidence maps (58 kB per frame) are most of the
-# file anyway.
+# Chunks hold up to this many bytes (at most 256 rows), and at least a block of rows (FRAME_BLOCK frames,
+# CONTROL_BLOCK_ROWS control rows), so that a block's allocation adds about one chunk per field: each new
+# chunk costs an H5Dwrite_chunk and an H5Dget_chunk_info_by_coord, which walks the dataset's chunks (0.1 us
+# each: 110 us with 1000). Images and confidence maps are stored raw: gzip level 1 made a 145 x 100 image
+# 7.9 kB instead of 14.5 kB for 0.15 ms per frame, and the raw float32 confidence maps (58 kB per frame) are
+# most of the file anyway.
 CHUNK_BYTES = 1 << 12
-# Control rows are written in blocks of at least this many (1 s at the 200 Hz control rate), when a
-# frame is appended; a killed writer loses at most these rows after the frames it wrote.
+# Chunks are allocated (and the file flushed) for this many frames at a time, and for control rows in
+# blocks of this many (1 s at the 200 Hz control rate). On close the extents are cut to the rows written;
+# the last chunk of each field keeps its full size (up to FRAME_BLOCK - 1 unused frames: 1.1 MB with
+# 145 x 100 images and confidence maps).
+FRAME_BLOCK = 16
 CONTROL_BLOCK_ROWS = 200
 
 
@@ -73,71 +82,77 @@ class Scan:
 
 
 class _Rows:
-    """One dataset appended row by row. The rows of the current chunk are kept in memory, and the chunk is
-    written whole (H5Dwrite_chunk: 3 us per dataset, against 10 us through a hyperslab selection and 70 us
-    through h5py's slicing) when it fills and on :meth:`write`. The extent grows a chunk at a time;
-    :meth:`trim` cuts it to the rows appended. A killed writer leaves up to a chunk of zero rows beyond
-    ``n_frames`` / ``n_control``, never read back.
+    """One dataset (unfiltered: rows are stored as their bytes) written row by row in place in the file.
+
+    Its chunks are allocated ahead, many rows at a time (:meth:`allocate`: the extent grown and each new
+    chunk written once as zeros with H5Dwrite_chunk, which gives it its place in the file and in the chunk
+    index; chunks never move after); :meth:`attach` hands over views of those chunks in a memory map of the
+    file, and :meth:`put` stores rows straight into them: no HDF5 call, metadata change or flush per row. The
+    chunk cache is never used (H5Dwrite_chunk bypasses it), so HDF5 holds no copy of a chunk that it could
+    write back over the rows stored; :meth:`trim`'s fill of the last chunk's unused rows reads the chunk
+    through the file, i.e. the page cache the map writes into.
     """
 
     def __init__(self, dataset: h5py.Dataset):
         self.dataset = dataset
         self.row_shape = dataset.shape[1:]
-        self.rows = 0
-        self._unwritten = 0
-        self._extent = 0
-        self._chunk = np.zeros(dataset.chunks, dataset.dtype)
-        self._chunk_rows = len(self._chunk)
-        self._write_chunk = dataset.id.write_direct_chunk   # h5py's .id is a property: bound once
+        self.dtype = dataset.dtype
+        self.allocated = 0
+        self._chunk_shape = dataset.chunks
+        self._zeros = np.zeros(self._chunk_shape, self.dtype)
+        self.chunk_bytes = self._zeros.nbytes
+        self._chunk_rows = self._chunk_shape[0]
         self._origin = (0,) * len(self.row_shape)
+        self._chunks: dict[int, np.ndarray] = {}   # chunk number -> its rows in the memory map
 
-    def append_row(self, value, write: bool = False) -> None:
-        """Append one row ``value`` (shaped ``row_shape``, or reshapable to it), cast to the dataset's dtype;
-        ``write``: and write its chunk now (as :meth:`write`)."""
+    def allocate(self, rows: int) -> list[tuple[int, int]]:
+        """Grow to whole chunks holding at least ``rows`` rows; returns the new chunks' (chunk number, file
+        offset in bytes)."""
+        size = self._chunk_rows
+        if rows <= self.allocated:
+            return []
+        end = -(-rows // size) * size
+        ds = self.dataset.id
+        ds.set_extent((end, *self.row_shape))
+        new = []
+        for row in range(self.allocated, end, size):
+            ds.write_direct_chunk((row, *self._origin), self._zeros)
+            new.append((row // size, ds.get_chunk_info_by_coord((row, *self._origin)).byte_offset))
+        self.allocated = end
+        return new
+
+    def attach(self, number: int, chunk: np.ndarray, done_rows: int) -> None:
+        """Write chunk ``number`` through ``chunk`` (a writable view of it, flat); the views of chunks wholly
+        below ``done_rows`` (rows never written again) are let go."""
+        for old in [n for n in self._chunks if (n + 1) * self._chunk_rows <= done_rows]:
+            del self._chunks[old]
+        self._chunks[number] = chunk.reshape(self._chunk_shape)
+
+    def put(self, row: int, value) -> None:
+        """Store row ``row`` (allocated): ``value`` shaped ``row_shape`` (or reshapable to it), cast to the
+        dataset's dtype."""
         if np.shape(value) != self.row_shape:
             value = np.reshape(value, self.row_shape)
-        at = self.rows % self._chunk_rows
-        if at == 0:
-            self._new_chunk()
-        self._chunk[at] = value
-        self.rows += 1
-        self._unwritten += 1
-        if write or at + 1 == self._chunk_rows:
-            self.write()
+        self._chunks[row // self._chunk_rows][row % self._chunk_rows] = value
 
-    def append(self, values: np.ndarray) -> None:
-        """Append rows ``values`` (k, *row_shape), cast to the dataset's dtype."""
+    def put_rows(self, row: int, values: np.ndarray) -> None:
+        """Store rows ``values`` (k, *row_shape) from row ``row`` on (allocated), cast to the dataset's dtype."""
         size, k, done = self._chunk_rows, len(values), 0
         while done < k:
-            at = self.rows % size
-            if at == 0:
-                self._new_chunk()
+            number, at = divmod(row + done, size)
             n = min(size - at, k - done)
-            self._chunk[at:at + n] = values[done:done + n]
-            self.rows += n
-            self._unwritten += n
-            if at + n == size:
-                self.write()
+            self._chunks[number][at:at + n] = values[done:done + n]
             done += n
 
-    def write(self) -> None:
-        """Write the current chunk if it holds rows not written yet."""
-        if self._unwritten:
-            last = self.rows - 1
-            self._write_chunk((last - last % self._chunk_rows, *self._origin), self._chunk)
-            self._unwritten = 0
+    def release(self) -> None:
+        """Let go of the memory-map views (before the file is trimmed and closed)."""
+        self._chunks.clear()
 
-    def _new_chunk(self) -> None:
-        """Start the next chunk: zeroed, with the extent grown to hold it."""
-        self._chunk[:] = 0
-        self._extent = self.rows + self._chunk_rows
-        self.dataset.id.set_extent((self._extent, *self.row_shape))
-
-    def trim(self) -> None:
-        """Cut the extent to the rows appended."""
-        if self._extent != self.rows:
-            self.dataset.id.set_extent((self.rows, *self.row_shape))
-            self._extent = self.rows
+    def trim(self, rows: int) -> None:
+        """Cut the extent to ``rows`` rows."""
+        if self.allocated != rows:
+            self.dataset.id.set_extent((rows, *self.row_shape))
+            self.allocated = rows
 
 
 class ScanWriter:
@@ -154,8 +169,8 @@ class ScanWriter:
     attrs : metadata stored as root attributes (strings, numbers) or JSON (dicts/lists).
     ground_truth : static simulation truth, name -> array (e.g. ``base_T_phantom``).
 
-    Every frame is written and flushed before :meth:`append_frame` returns; control rows are written
-    with a frame once :data:`CONTROL_BLOCK_ROWS` have come since the last block, and on :meth:`close`.
+    Every frame is in the file and counted before :meth:`append_frame` returns, with the control rows
+    appended before it.
     """
 
     def __init__(self, path: str | Path, image_shape: tuple[int, int], probe_T_image: np.ndarray,
@@ -190,55 +205,71 @@ class ScanWriter:
             for name, (shape, dtype) in fields.items():
                 shape = tuple(shape)
                 row_bytes = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
-                chunk_rows = max(1, min(256, CHUNK_BYTES // row_bytes))
+                block_rows = FRAME_BLOCK if group == "frames" else CONTROL_BLOCK_ROWS
+                chunk_rows = max(block_rows, min(256, CHUNK_BYTES // row_bytes))
                 where = f if name.startswith("ground_truth/") else g
                 dataset = where.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype,
                                                chunks=(chunk_rows, *shape))
                 self._datasets[group, name] = _Rows(dataset)
         self._frame_rows = tuple(self._datasets["frames", name] for name in self._frame_names)
-        self._n_frames = 0
-        self._n_control = 0
-        self._n_control_written = 0
-        # one chunk, allocated here: rewriting it never moves it, so a reader sees each count once written
-        rows_written = f.create_dataset("rows_written", data=np.zeros(2, np.int64), chunks=(2,))
-        self._write_rows_written = rows_written.id.write_direct_chunk
+        self._control_rows = tuple(self._datasets["control", name] for name in self._control_names)
+        self._n_frames = self._frames_allocated = 0
+        self._n_control = self._control_allocated = 0
+        # one chunk, allocated here and then rewritten in place (os.pwrite), so a reader sees each count
+        rows_written = f.create_dataset("rows_written", shape=(2,), dtype=np.int64, chunks=(2,))
+        rows_written.id.write_direct_chunk((0,), np.zeros(2, np.int64))
+        self._rows_written_offset = rows_written.id.get_chunk_info_by_coord((0,)).byte_offset
         f.swmr_mode = True
+        self._fd = os.open(self.path, os.O_RDWR)
 
     def append_frame(self, values: dict[str, np.ndarray]) -> None:
-        """Append one frame; every declared frame field must be given. Flushed before returning."""
+        """Append one frame; every declared frame field must be given. In the file (and counted) before
+        returning."""
         self._check("frames", self._frame_names, values, self._n_frames)
+        row = self._n_frames
+        if row == self._frames_allocated:
+            self._frames_allocated = row + FRAME_BLOCK
+            self._allocate(self._frame_rows, self._frames_allocated, row)
         for name, rows in zip(self._frame_names, self._frame_rows):
-            rows.append_row(values[name], write=True)
+            rows.put(row, values[name])
         self._n_frames += 1
-        if self._n_control - self._n_control_written >= CONTROL_BLOCK_ROWS:
-            self._write_control()
-        self._f.flush()
         self._set_rows_written()
 
     def append_control(self, values: dict[str, np.ndarray]) -> None:
-        """Append one control-rate row (flushed with the next frame)."""
+        """Append one control-rate row (counted with the next frame)."""
         self._check("control", self._control_names, values, self._n_control)
         self.append_control_rows({name: np.asarray(values[name])[None] for name in self._control_names})
 
     def append_control_rows(self, rows: dict[str, np.ndarray]) -> None:
-        """Append a block of control-rate rows at once, each field (k, ...) (one write per field, so a
-        200 Hz log costs little); written in blocks (see :data:`CONTROL_BLOCK_ROWS`)."""
+        """Append a block of control-rate rows at once, each field (k, ...) (one copy per field, so a
+        200 Hz log costs little); counted in /rows_written with the next frame."""
         missing = set(self._control_names) ^ set(rows)
         if missing:
             raise ValueError(f"{self.path}: control block: fields {sorted(missing)} missing or undeclared")
         k = len(rows[self._control_names[0]]) if self._control_names else 0
         if k == 0:
             return
-        for name in self._control_names:
-            column = self._datasets["control", name]
-            column.append(np.reshape(rows[name], (k, *column.row_shape)))
+        row = self._n_control
+        if row + k > self._control_allocated:
+            self._control_allocated = -(-(row + k) // CONTROL_BLOCK_ROWS) * CONTROL_BLOCK_ROWS
+            self._allocate(self._control_rows, self._control_allocated, row)
+        for name, column in zip(self._control_names, self._control_rows):
+            column.put_rows(row, np.reshape(rows[name], (k, *column.row_shape)))
         self._n_control += k
 
-    def _write_control(self) -> None:
-        """Write the control rows appended so far (counted in /rows_written after the next flush)."""
-        for name in self._control_names:
-            self._datasets["control", name].write()
-        self._n_control_written = self._n_control
+    def _allocate(self, columns: tuple[_Rows, ...], rows: int, done_rows: int) -> None:
+        """Allocate ``columns``' chunks for ``rows`` rows, flush (the chunk index and extents are then in the
+        file) and map the new chunks; rows below ``done_rows`` are never written again."""
+        new = [(column, number, offset) for column in columns for number, offset in column.allocate(rows)]
+        if not new:
+            return
+        self._f.flush()
+        start = min(offset for _, _, offset in new) // mmap.ALLOCATIONGRANULARITY * mmap.ALLOCATIONGRANULARITY
+        end = max(offset + column.chunk_bytes for column, _, offset in new)
+        mapped = mmap.mmap(self._fd, end - start, offset=start)
+        for column, number, offset in new:
+            column.attach(number, np.frombuffer(mapped, column.dtype, column.chunk_bytes // column.dtype.itemsize,
+                                                offset - start), done_rows)
 
     def _check(self, group: str, names: tuple, values: dict, row: int) -> None:
         if len(values) != len(names) or not all(name in values for name in names):
@@ -248,8 +279,9 @@ class ScanWriter:
                              f"undeclared fields {sorted(extra)}")
 
     def _set_rows_written(self) -> None:
-        """Count the frames and control rows written so far in /rows_written (after they are flushed)."""
-        self._write_rows_written((0,), np.array([self._n_frames, self._n_control_written], np.int64))
+        """Count the frames and control rows in the file so far in /rows_written (after they are stored)."""
+        counts = np.array([self._n_frames, self._n_control], np.int64)
+        os.pwrite(self._fd, counts.tobytes(), self._rows_written_offset)
 
     def set_attrs(self, values: dict) -> None:
         """Set root attributes (e.g. why the scan stopped) while writing."""
@@ -259,13 +291,17 @@ class ScanWriter:
     def close(self, complete: bool = True) -> None:
         """Close the file; ``complete`` marks the scan finished (a crash leaves it False)."""
         if self._f.id.valid:
-            self._write_control()
             for rows in self._datasets.values():
-                rows.trim()
+                rows.release()
+            for rows in self._frame_rows:
+                rows.trim(self._n_frames)
+            for rows in self._control_rows:
+                rows.trim(self._n_control)
             self._f.flush()
             self._set_rows_written()
             self._f.attrs.update(n_frames=self._n_frames, n_control=self._n_control, complete=bool(complete))
             self._f.close()
+            os.close(self._fd)
 
     def __enter__(self) -> "ScanWriter":
         return self
