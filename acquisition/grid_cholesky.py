@@ -22,10 +22,10 @@ and extend-adds as the factorisation, and only the backward substitution runs se
 stored factor columns.
 
 Cost on the confidence maps' 143 x 100 grid (1695 fronts, 32 Mflop per factorisation with the rhs
-row; thread CPU on one AVX-512 core): ~2.3 ms to factor, 0.37 ms backward; of the factorisation, the
-extend-adds (~96 000 pieces of 8 values on average) ~0.55 ms, the update matrices ~0.55 ms, the own
-columns ~0.75 ms (half of it the panels' scalar diagonal blocks and row loops), zeroing and assembly
-~0.25 ms. Measured and not kept: numba loop kernels for the update matrices (4x slower than dgemm),
+row; thread CPU): on one AVX-512 core ~1.9 ms to factor, 0.37 ms backward; on one AMD Zen 3 core
+(AVX2, 2.45 GHz) ~2.2 ms and 0.47 ms. Of the factorisation, roughly a quarter each: the extend-adds
+(~96 000 pieces of 8 values on average), the update matrices, the own columns (half of it the panels'
+scalar diagonal blocks and row loops), and zeroing and assembly with the rest. Measured and not kept: numba loop kernels for the update matrices (4x slower than dgemm),
 merging small fronts into their parents (more flops for fewer fronts), dissections chosen by a
 flop/front-count cost model (up to 8 % fewer flops, no faster).
 """
