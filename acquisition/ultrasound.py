@@ -51,6 +51,8 @@ AIR, GEL, BONE = LABEL["air"], LABEL["gel"], LABEL["bone"]
 SKIN_SMOOTHING_VOXELS = 0.8  # Gaussian sigma of the smoothed skin indicator, voxels
 OCCUPANCY_PAD = int(math.ceil(3.0 * SKIN_SMOOTHING_VOXELS))   # air voxels around the smoothed indicator
 _SMOOTHED: dict[int, tuple[weakref.ref, np.ndarray]] = {}     # id(labels) -> (labels, its smoothed indicator)
+_LN2, _INV_LN10, _SQRT2 = math.log(2.0), 1.0 / math.log(10.0), math.sqrt(2.0)
+_MANTISSA_STEP = 2.0 ** -23   # float32 mantissa unit
 
 
 class UltrasoundError(ValueError):
@@ -413,6 +415,57 @@ def _magnitude_area(by_re, by_im, out):
             out[i, c] *= scale
 
 
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _log10_near(bits):
+    """log10 of the positive normal float32 with bit pattern ``bits`` (int32), float64, within 3.1e-10 of
+    the exact value: the exponent and the mantissa m apart (m in [sqrt(1/2), sqrt(2)), exact in float64), ln m
+    by the atanh series 2 s (1 + s^2/3 + ... + s^8/9), s = (m - 1) / (m + 1), |s| < 0.172. Integer and
+    float arithmetic only: the compiler vectorises it (log10f, a library call, it cannot)."""
+    exponent = float(((bits >> 23) & 0xFF) - 127)
+    m = 1.0 + float(bits & 0x7FFFFF) * _MANTISSA_STEP
+    if m > _SQRT2:
+        m *= 0.5
+        exponent += 1.0
+    s = (m - 1.0) / (m + 1.0)
+    s2 = s * s
+    ln_m = 2.0 * s * (1.0 + s2 * (1.0 / 3.0 + s2 * (1.0 / 5.0 + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0)))))
+    return (exponent * _LN2 + ln_m) * _INV_LN10
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _log_compress(envelope, noise, noise_power, tgc_db, dynamic_range_db, level, out):
+    """The display's grey levels (R, C) uint8 into ``out``: power = noise * noise_power + envelope^2
+    (float32, at least 1e-30), dB = 10 log10(power) + tgc_db (R, 1), grey = (dB + dynamic_range_db) * 255 /
+    dynamic_range_db clipped to [0, 255] and truncated, every step in float32 as NumPy does it with
+    log10f. The logarithm comes from :func:`_log10_near` instead (3.1e-10 from the exact one), and
+    log10f is called only for the pixels whose grey level from it lies within 1e-3 of an integer: log10f
+    differs from it by at most 1.0e-6 (every float32 power in [1e-30, 1e6] checked), which with the
+    float32 steps' roundings moves a grey level by less than 1.2e-4, so every other pixel truncates to
+    the same integer. ``level`` (R, C) float32 scratch."""
+    rows, columns = envelope.shape
+    ten, tiny = np.float32(10.0), np.float32(1e-30)
+    range_db, scale = np.float32(dynamic_range_db), np.float32(255.0 / dynamic_range_db)
+    bits = level.view(np.int32)
+    for r in range(rows):
+        for c in range(columns):
+            power = np.float32(noise[r, c] * noise_power + envelope[r, c] * envelope[r, c])
+            level[r, c] = tiny if power < tiny else power
+        tgc = tgc_db[r, 0]
+        near = False
+        for c in range(columns):   # the compiler vectorises this loop
+            grey = ((_log10_near(bits[r, c]) * 10.0 + tgc) + range_db) * scale
+            whole = np.floor(grey)
+            near |= (grey - whole < 1e-3) | (whole + 1.0 - grey < 1e-3)
+            out[r, c] = np.uint8(min(max(whole, 0.0), 255.0))
+        if near:
+            for c in range(columns):
+                grey = ((_log10_near(bits[r, c]) * 10.0 + tgc) + range_db) * scale
+                whole = np.floor(grey)
+                if grey - whole < 1e-3 or whole + 1.0 - grey < 1e-3:
+                    exact = ((np.log10(level[r, c]) * ten + tgc) + range_db) * scale
+                    out[r, c] = np.uint8(min(max(exact, np.float32(0.0)), np.float32(255.0)))
+
+
 class UltrasoundSimulator:
     """B-mode frames of one tissue model through one probe.
 
@@ -590,13 +643,8 @@ class UltrasoundSimulator:
 
     def display(self, envelope: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Scanner display of an envelope (rows, columns): electronic noise, TGC, log compression -> uint8."""
-        level = rng.standard_exponential(envelope.shape, dtype=np.float32)   # float32 in place from here on
-        level *= self.noise_power
-        level += envelope * envelope                       # power
-        np.maximum(level, np.float32(1e-30), out=level)    # 1e-30: -300 dB, black
-        np.log10(level, out=level)
-        level *= 10.0
-        level += self.tgc_db                               # dB after TGC
-        level += self.params.dynamic_range_db
-        level *= 255.0 / self.params.dynamic_range_db
-        return np.clip(level, 0.0, 255.0, out=level).astype(np.uint8)
+        noise = rng.standard_exponential(envelope.shape, dtype=np.float32)
+        image = np.empty(envelope.shape, np.uint8)
+        _log_compress(envelope, noise, self.noise_power, self.tgc_db, self.params.dynamic_range_db,
+                      np.empty(envelope.shape, np.float32), image)   # power floor 1e-30: -300 dB, black
+        return image

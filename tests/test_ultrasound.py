@@ -253,6 +253,37 @@ def test_in_air_reverberation_bands_decay_to_the_noise_floor(fat_block):
     assert profile[band_rows[0]] > 200
 
 
+def test_display_grey_levels_are_numpy_log10f_ones(fat_block):
+    """The display's fast logarithm (log10f only near a grey-level boundary) gives NumPy's float32 levels,
+    also for envelopes placed on the boundaries to within a float32 step."""
+    sim = fat_block
+    rows, columns = PROBE.rows, PROBE.columns
+    dr = sim.params.dynamic_range_db
+
+    def numpy_display(envelope, rng):
+        level = rng.standard_exponential(envelope.shape, dtype=np.float32)
+        level *= sim.noise_power
+        level += envelope * envelope
+        np.maximum(level, np.float32(1e-30), out=level)
+        np.log10(level, out=level)
+        level *= 10.0
+        level += sim.tgc_db
+        level += dr
+        level *= 255.0 / dr
+        return np.clip(level, 0.0, 255.0, out=level).astype(np.uint8)
+
+    rng = np.random.default_rng(5)
+    log_uniform = (10.0 ** rng.uniform(-9.0, 1.0, (rows, columns))).astype(np.float32)
+    # Envelopes whose grey level is an integer (plus or minus a hair), noise negligible beside them.
+    grey = rng.integers(0, 257, (rows, columns)) + rng.choice([-1e-4, 0.0, 1e-4], (rows, columns))
+    power_db = grey * dr / 255.0 - dr - sim.tgc_db
+    boundary = np.sqrt(10.0 ** (power_db / 10.0)).astype(np.float32)
+    for envelope in (log_uniform, boundary, np.nextafter(boundary, np.float32(0.0)), np.zeros_like(boundary)):
+        for seed in range(3):
+            np.testing.assert_array_equal(sim.display(envelope, np.random.default_rng(seed)),
+                                          numpy_display(envelope, np.random.default_rng(seed)))
+
+
 def _layered_column(spacing: float) -> TissueModel:
     """x, y in [-25, 25] x [-5, 5] mm, from z = -50 mm up: 1.5 mm skin, fat, a 3 mm fibroglandular
     sheet 20 mm above the skin surface, fat, a bone plate (the support) 35 mm above it."""
