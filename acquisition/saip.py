@@ -44,7 +44,7 @@ import numpy as np
 import pinocchio as pin
 
 from acquisition.robot_model import RobotModel
-from acquisition.spatial_spring import SpatialSpring
+from acquisition.spatial_spring import SpatialSpring, _spring_between, co_stiffness
 from pipeline.params import param
 
 
@@ -98,9 +98,11 @@ def _measured_velocity(q, q_prev, base_T_desired, dt):
 
 
 @numba.njit(cache=True)
-def _saip_step(q, dq, books, V, W, tau_ns, J, M_upper, nle, Ag, joint, constants, energy_limit, power_limit, tanks,
-               compensate_gravity):
-    """One controller period from pinocchio's outputs and the springs (steps 1-5 of the module docstring).
+def _saip_step(q, dq, books, base_T_desired, base_T_probe, Go, Gt, Gc, nullspace, V_ns, tau_ns, J, M_upper, nle, Ag,
+               joint, constants, energy_limit, power_limit, tanks, compensate_gravity):
+    """One controller period from pinocchio's outputs (steps 1-5 of the module docstring), the spatial spring
+    evaluated here (:meth:`acquisition.spatial_spring.SpatialSpring.between` of the desired and the probe pose
+    (4, 4), co-stiffnesses Go, Gt, Gc (3, 3)).
 
     ``books`` (5, 7) holds q_prev, the torque held during the last period through the tanks, the tank
     energies, their cumulative outflow and inflow: the held torque's exchange is booked against the tanks,
@@ -108,10 +110,14 @@ def _saip_step(q, dq, books, V, W, tau_ns, J, M_upper, nle, Ag, joint, constants
     of M ``M_upper`` (7, 7), the nonlinear effects ``nle`` = C dq + g (7,) and the centroidal map ``Ag``
     (6, 7), with which g(q) = -Ag_linear^T g0, C dq = nle - g and T = 1/2 dq^T M dq are formed as
     :meth:`acquisition.robot_model.RobotModel.dynamics` forms them (the same operations, so the same bits);
-    J the probe body Jacobian (6, 7); V the springs' energy, W the spatial spring's wrench (6,) in the probe
-    frame, tau_ns the null-space torque (7,). ``joint`` (5, 7) holds damping, the limit springs' lower and
-    upper start, dq_max and tau_max; ``constants`` the period, epsilon, the limit stiffness per inertia,
-    Emax, Pmax, the tank cap and the gravity field (3). Returns tau, T, lambda, beta, P_m and P_c."""
+    J the probe body Jacobian (6, 7); with ``nullspace`` the null-space spring's energy V_ns is added to the
+    spatial spring's and its torque tau_ns (7,) acts. ``joint`` (5, 7) holds damping, the limit springs'
+    lower and upper start, dq_max and tau_max; ``constants`` the period, epsilon, the limit stiffness per
+    inertia, Emax, Pmax, the tank cap and the gravity field (3). Returns tau, T, lambda, beta, P_m, P_c, the
+    springs' energy V (unscaled) and the scaled spatial-spring wrench lambda W (6,) in the probe frame."""
+    V, W = _spring_between(base_T_desired, base_T_probe, Go, Gt, Gc)
+    if nullspace:
+        V += V_ns
     n = q.shape[0]
     q_prev, tau_tank, tank, delivered, received = books[0], books[1], books[2], books[3], books[4]
     dt, eps, limit_k, max_energy, max_power, tank_max = (constants[0], constants[1], constants[2], constants[3],
@@ -140,7 +146,7 @@ def _saip_step(q, dq, books, V, W, tau_ns, J, M_upper, nle, Ag, joint, constants
     gravity_power = 0.0
     for j in range(n):
         gravity_power += gravity[j] * dq[j]
-    return tau, T, lam, beta, motion_power, motion_power + gravity_power
+    return tau, T, lam, beta, motion_power, motion_power + gravity_power, V, lam * W
 
 
 @dataclass(frozen=True)
@@ -251,6 +257,8 @@ class SaipController:
         self.model = model
         self.params = params
         self.spring = params.spring()
+        self._co_stiffness = tuple(co_stiffness(K) for K in (self.spring.rotational, self.spring.translational,
+                                                            self.spring.coupling))   # Go, Gt, Gc of the step kernel
         self.damping = np.asarray(params.joint_damping_nms_per_rad, float)
         # joint-limit springs of stiffness M_nn (2 pi f)^2: every joint's limit mode has the frequency f,
         # well below the control rate, whatever the joint's inertia
@@ -262,6 +270,7 @@ class SaipController:
                                            params.tank_max_energy_j], model.model.gravity.linear])
         self._switches = (params.energy_limit, params.power_limit, params.tanks, params.compensate_gravity)
         self._zero = np.zeros(7)
+        self._pinocchio = (model.model, model.data, model.probe_frame, model.data.oMf)   # looked up once
         self.state: SaipState | None = None
         # q_prev, the torque held through the tanks, the tank energies, their cumulative outflow to the joints
         # and inflow (before the cap), J: the step's kernel books them in place
@@ -293,21 +302,22 @@ class SaipController:
         if not finite:
             raise ValueError("SaipController.step: the measured q or the desired pose contains NaN or inf; "
                              "check the measurement and the reference trajectory")
-        m, d, frame = self.model.model, self.model.data, self.model.probe_frame
+        m, d, frame, placements = self._pinocchio
         pin.crba(m, d, q, pin.Convention.WORLD)      # M (upper triangle), joint Jacobians, Ag
         nle = pin.rnea(m, d, q, dq, self._zero)      # C(q, dq) dq + g(q)
         pin.updateFramePlacement(m, d, frame)
-        base_T_probe = d.oMf[frame].homogeneous
+        base_T_probe = placements[frame].homogeneous
         J = pin.getFrameJacobian(m, d, frame, pin.LOCAL)
-        V, W = self.spring.between(base_T_desired, base_T_probe)
-        tau_ns = self._zero
-        if q_posture is not None and p.nullspace_stiffness_nm_per_rad > 0.0:
+        nullspace = q_posture is not None and p.nullspace_stiffness_nm_per_rad > 0.0
+        tau_ns, V_ns = self._zero, 0.0
+        if nullspace:
             e = np.asarray(q_posture, float) - q
             e_n = e - np.linalg.pinv(J) @ (J @ e)
             tau_ns = p.nullspace_stiffness_nm_per_rad * e_n
-            V += 0.5 * p.nullspace_stiffness_nm_per_rad * float(e_n @ e_n)
-        tau, T, lam, beta, motion_power, controller_power = _saip_step(
-            q, dq, self._books, V, W, tau_ns, J, d.M, nle, d.Ag, self._joint, self._constants, *self._switches)
+            V_ns = 0.5 * p.nullspace_stiffness_nm_per_rad * float(e_n @ e_n)
+        tau, T, lam, beta, motion_power, controller_power, V, wrench = _saip_step(
+            q, dq, self._books, base_T_desired, base_T_probe, *self._co_stiffness, nullspace, V_ns, tau_ns, J,
+            d.M, nle, d.Ag, self._joint, self._constants, *self._switches)
         self.state = SaipState(time_s, T, lam * V, T + lam * V, motion_power, controller_power, lam, beta,
-                               self.tank_energy.copy(), tau, dq, base_T_probe, lam * W)
+                               self.tank_energy.copy(), tau, dq, base_T_probe, wrench)
         return tau
