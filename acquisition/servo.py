@@ -30,6 +30,7 @@ beyond ``windup_limit_m`` / ``windup_limit_rad`` (anti-windup, see :meth:`Visual
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -73,8 +74,7 @@ class ServoParams:
                              f"min_contact_confidence {self.min_contact_confidence}")
 
 
-@dataclass(frozen=True)
-class ServoStep:
+class ServoStep(NamedTuple):
     """One servo update: the increments, the pivot used and the accumulated adjustment."""
 
     dz_m: float
@@ -91,7 +91,8 @@ def adjustment(dz_m: float, dtheta_rad: float, pivot_x_m: float) -> np.ndarray:
     H_t = se3.make(translation=(pivot_x_m, 0.0, 0.0))
     c, s = np.cos(dtheta_rad), np.sin(dtheta_rad)
     H_dtheta = se3.make(rotation=np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]))
-    return H_dz @ H_t @ H_dtheta @ se3.inv(H_t)
+    H_t_inv = se3.make(translation=(-pivot_x_m, -0.0, -0.0))   # se3.inv(H_t) bit for bit: -(R^T t) of R = I
+    return H_dz @ H_t @ H_dtheta @ H_t_inv
 
 
 def planar_parameters(ref_T_adj: np.ndarray) -> tuple[float, float, float]:
@@ -121,6 +122,15 @@ def limit_deviation(ref_T_adj: np.ndarray, max_translation_m: float, max_rotatio
     return se3.make(np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]), (t[0], 0.0, t[1])), True
 
 
+def _clip(x: float, lo: float, hi: float) -> float:
+    """np.clip of one float (its choices: NaN kept, max(x, lo) is lo unless x > lo, then min likewise, so
+    -0.0 clipped at 0.0 gives 0.0) without its array round trip (5 us)."""
+    if x != x:
+        return x
+    x = x if x > lo else lo
+    return x if x < hi else hi
+
+
 class VisualServo:
     """The servo state: the accumulated adjustment ref_T_adj and the filtered error rates.
 
@@ -138,8 +148,8 @@ class VisualServo:
     def reset(self, ref_T_adj: np.ndarray | None = None) -> None:
         """Start again from ``ref_T_adj`` (default identity) with no error history."""
         self.ref_T_adj = np.eye(4) if ref_T_adj is None else np.asarray(ref_T_adj, float).copy()
-        self._previous: np.ndarray | None = None
-        self._rate = np.zeros(2)
+        self._previous: tuple[float, float] | None = None   # (e_c, e_theta) of the last frame
+        self._rate = (0.0, 0.0)                              # their filtered rates
 
     def step(self, features: ServoFeatures, dt_s: float, feedforward_rate: tuple[float, float] = (0.0, 0.0),
              tracking_lag: tuple[float, float] = (0.0, 0.0)) -> ServoStep:
@@ -153,28 +163,28 @@ class VisualServo:
         and pushing the reference further would only store a larger press for later).
         """
         p = self.params
-        errors = np.array([features.e_c, features.e_theta_rad])
+        e_c, e_theta = float(features.e_c), float(features.e_theta_rad)
         if self._previous is not None and dt_s > 0:
-            raw = (errors - self._previous) / dt_s
             alpha = dt_s / (p.derivative_filter_s + dt_s)
-            self._rate = self._rate + alpha * (raw - self._rate)
-        self._previous = errors
-        e_c, e_theta = errors
+            (e_c_previous, e_theta_previous), (de_c, de_theta) = self._previous, self._rate
+            self._rate = (de_c + alpha * ((e_c - e_c_previous) / dt_s - de_c),
+                          de_theta + alpha * ((e_theta - e_theta_previous) / dt_s - de_theta))
+        self._previous = (e_c, e_theta)
         de_c, de_theta = self._rate
         kd_theta = p.kd_theta
         rate_z = p.kp_z * (e_c + p.k3_z * e_c**3) + p.kd_z * de_c
         rate_theta = p.kp_theta * (e_theta + p.k3_theta * e_theta**3)
         if p.controller == "pd_ff":
             # Without contact the barycentre carries no orientation information: hold the angle.
-            trust = np.clip((features.c_mean - p.no_contact_confidence)
-                            / (p.min_contact_confidence - p.no_contact_confidence), 0.0, 1.0)
+            trust = _clip((features.c_mean - p.no_contact_confidence)
+                          / (p.min_contact_confidence - p.no_contact_confidence), 0.0, 1.0)
             rate_theta *= trust
             kd_theta *= trust
             rate_z += feedforward_rate[0]
             rate_theta += feedforward_rate[1]
         rate_theta += kd_theta * de_theta
-        rate_z = float(np.clip(rate_z, -p.max_rate_z_m_s, p.max_rate_z_m_s))
-        rate_theta = float(np.clip(rate_theta, -p.max_rate_theta_rad_s, p.max_rate_theta_rad_s))
+        rate_z = _clip(rate_z, -p.max_rate_z_m_s, p.max_rate_z_m_s)
+        rate_theta = _clip(rate_theta, -p.max_rate_theta_rad_s, p.max_rate_theta_rad_s)
         dz, dtheta = rate_z * dt_s, rate_theta * dt_s
         lag_z, lag_theta = tracking_lag
         if abs(lag_z) > p.windup_limit_m and dz * lag_z > 0:
