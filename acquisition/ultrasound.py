@@ -25,7 +25,8 @@ Per scan line (one per image column, along the probe's z axis from its face poin
    passed Generator each frame), time-gain compensation, log compression to ``dynamic_range_db``.
 
 Everything that depends only on the tissue model is prepared once in :class:`UltrasoundSimulator`;
-per frame the work is one numba pass over the lines plus OpenCV filtering.
+per frame the work is three compiled passes: the reflectivity line by line, the PSF and envelope, and
+the display (after NumPy's noise draw).
 """
 
 from __future__ import annotations
@@ -34,9 +35,11 @@ import math
 import weakref
 from dataclasses import dataclass
 
-import cv2
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 from scipy.ndimage import gaussian_filter
 
 from acquisition.compression import strain_profile
@@ -397,21 +400,85 @@ def _reflectivity(labels, origin, inv_spacing, sample_depth, speed, impedance, a
         _add_scatter(rf, c, p, direction, rows, t_m, weight, occupied, gain_m, m, inv_cell, seed, s_re, s_im)
 
 
+@intrinsic
+def _fma32(typingctx, a, b, c):
+    """a * b + c in float32 with one rounding (LLVM's fma; one instruction on FMA3 CPUs)."""
+    if not a == b == c == types.float32:
+        return None
+
+    def codegen(context, builder, signature, args):
+        fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.FloatType(), [ir.FloatType()] * 3),
+                                             "llvm.fma.f32")
+        return builder.call(fma, args)
+
+    return types.float32(types.float32, types.float32, types.float32), codegen
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _beam_at(x, j, lateral):
+    """The beam pass (:func:`_psf_envelope`) at float j of an interleaved (re, im) row x, zero outside it."""
+    def at(i):
+        return x[i] if 0 <= i < x.shape[0] else np.float32(0.0)
+
+    total = _fma32(at(j), lateral[0], (at(j - 2) + at(j + 2)) * lateral[1])
+    for t in range(2, len(lateral)):
+        total = _fma32(at(j + 2 * t) + at(j - 2 * t), lateral[t], total)
+    return total
+
+
 @numba.njit(cache=True, error_model="numpy")
-def _magnitude_area(by_re, by_im, out):
-    """The analytic signal's magnitude of the PSF outputs ``by_re`` = (re, im) * h_re and ``by_im`` = (re, im)
-    * h_im (N, C, 2) float32, averaged over each N / R rows into ``out`` (R, C) float32: cv2.resize INTER_AREA's
-    integer-factor arithmetic (the rows summed in order from 0, times 1 / factor, float32)."""
-    factor = by_re.shape[0] // out.shape[0]
+def _psf_envelope(rf, lateral, axial_re, axial_im, beam, by_re, by_im, out):
+    """Envelope of the reflectivity rf (N, C, 2) float32 through the separable PSF into ``out`` (R, C)
+    float32: the Gaussian beam across lines, then the analytic pulse along them (zero outside the
+    image), the magnitude of the analytic signal (rf * h_re - i rf * h_im's parts recombined), averaged
+    over each N / R rows (the rows summed in order from 0, times 1 / factor, float32).
+
+    The taps are tuples from the centre out (the beam and the real pulse are even, the imaginary pulse
+    odd; its centre tap unused), so the tap loops unroll. The arithmetic is that of OpenCV's sepFilter2D
+    on AVX2 with FMA3, which this replaces (bit-identical for beams of 3 or 5 taps, the default 5; for
+    more, OpenCV's generic row filter sums in another order): across lines
+    fma(x[+2] + x[-2], k2, fma(x, k0, (x[-1] + x[+1]) * k1)) (further taps likewise outside), along them
+    fma(x[+k] + x[-k], h_k, ...) from fma(x, h_0, 0) for the even pulse and fma(x[+k] - x[-k], h_k, ...)
+    from 0 for the odd one, k = 1, 2, ... Scratch: beam (N + 2 H, 2 C) for the beam pass with H zero
+    rows above and below (H = len(axial_re) - 1), by_re and by_im (2 C,) for one row through each pulse."""
+    n_rf, columns = rf.shape[0], rf.shape[1]
+    width = 2 * columns                 # (re, im) interleaved along the row
+    lines = rf.reshape(n_rf, width)
+    reach = 2 * (len(lateral) - 1)      # the beam's last tap, in floats along the row
+    half = len(axial_re) - 1
+    zero = np.float32(0.0)
+    beam[:half] = zero
+    beam[half + n_rf:] = zero
+    for n in range(n_rf):
+        x, row = lines[n], beam[half + n]
+        for m in range(width - 2 * reach):   # float j = m + reach: indices from m stay non-negative
+            total = _fma32(x[m + reach], lateral[0], (x[m + reach - 2] + x[m + reach + 2]) * lateral[1])
+            for t in range(2, len(lateral)):
+                total = _fma32(x[m + reach + 2 * t] + x[m + reach - 2 * t], lateral[t], total)
+            row[m + reach] = total
+        for j in range(min(reach, width)):   # the edge lines: their neighbours past the edge are zero
+            row[j] = _beam_at(x, j, lateral)
+            row[width - 1 - j] = _beam_at(x, width - 1 - j, lateral)
+    factor = n_rf // out.shape[0]
     scale = np.float32(1.0) / np.float32(factor)
-    out[:] = 0.0
     for i in range(out.shape[0]):
+        out[i] = zero
         for n in range(i * factor, (i + 1) * factor):
-            for c in range(out.shape[1]):   # along the row: the compiler vectorises it
-                re = by_re[n, c, 0] - by_im[n, c, 1]
-                im = by_im[n, c, 0] + by_re[n, c, 1]
+            centre = half + n
+            for j in range(width):      # the compiler vectorises it, the taps unrolled
+                even = _fma32(beam[centre, j], axial_re[0], zero)
+                odd = zero
+                for k in range(1, half + 1):
+                    up, down = beam[centre + k, j], beam[centre - k, j]
+                    even = _fma32(up + down, axial_re[k], even)
+                    odd = _fma32(up - down, axial_im[k], odd)
+                by_re[j] = even
+                by_im[j] = odd
+            for c in range(columns):
+                re = by_re[2 * c] - by_im[2 * c + 1]
+                im = by_im[2 * c] + by_re[2 * c + 1]
                 out[i, c] += np.sqrt(re * re + im * im)
-        for c in range(out.shape[1]):
+        for c in range(columns):
             out[i, c] *= scale
 
 
@@ -534,6 +601,12 @@ class UltrasoundSimulator:
                                   f"model an origin near the tissue")
         self.axial_re, self.axial_im = self._axial_pulse()
         self.lateral = self._lateral_beam()
+        # Each kernel from its centre out (the beam and the real pulse even, the imaginary pulse odd).
+        beam_half, pulse_half = self.lateral.shape[1] // 2, self.axial_re.shape[0] // 2
+        self._psf_taps = (tuple(self.lateral[0, beam_half:]), tuple(self.axial_re[pulse_half:, 0]),
+                          tuple(self.axial_im[pulse_half:, 0]))
+        self._psf_scratch = (np.zeros((self.n_display + 2 * pulse_half, 2 * self.probe.columns), np.float32),
+                             np.zeros(2 * self.probe.columns, np.float32), np.zeros(2 * self.probe.columns, np.float32))
         rows_z = self.probe.row_z_m()
         self.tgc_db = (2.0 * p.tgc_db_cm_mhz * f0 / 1e6 * rows_z * 100.0 + p.gain_db).astype(np.float32)[:, None]
         self.noise_power = np.float32(10.0 ** (p.noise_db / 10.0))
@@ -630,15 +703,11 @@ class UltrasoundSimulator:
         return SimulatedFrame(image=image, coupled=coupled, indentation_m=indentation_m, stress_pa=stress)
 
     def envelope(self, rf: np.ndarray) -> np.ndarray:
-        """Envelope of the reflectivity (N, C, 2) through the PSF, resampled to (rows, columns) float32."""
-        border = cv2.BORDER_CONSTANT
-        # One 2-channel pass per pulse component: (re, im) * h_re and (re, im) * h_im.
-        by_re = cv2.sepFilter2D(rf, -1, self.lateral, self.axial_re, borderType=border)
-        by_im = cv2.sepFilter2D(rf, -1, self.lateral, self.axial_im, borderType=border)
-        # |analytic signal| and the area resampling in one pass (0.16 -> 0.03 ms per frame); not cv2.magnitude,
-        # whose last bit depends on where its buffers lie in memory
+        """Envelope of the reflectivity (N, C, 2) float32 through the PSF, resampled to (rows, columns)
+        float32 (one compiled pass, :func:`_psf_envelope`)."""
         envelope = np.empty((self.probe.rows, self.probe.columns), np.float32)
-        _magnitude_area(by_re, by_im, envelope)
+        _psf_envelope(np.ascontiguousarray(rf, np.float32), self._psf_taps[0], self._psf_taps[1],
+                      self._psf_taps[2], *self._psf_scratch, envelope)
         return envelope
 
     def display(self, envelope: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -111,6 +112,28 @@ def test_geometric_indentation_is_the_depth_below_the_surface(fat_block):
     # Face point at x (probe) sits at phantom z = SKIN_Z - x sin(tilt); along the tilted beam its depth
     # below the plane is -x sin(tilt) / cos(tilt).
     np.testing.assert_allclose(tilted, -PROBE.line_x_m() * np.tan(tilt), atol=2e-6)
+
+
+def test_psf_envelope_is_opencv_sepfilter2d_magnitude(fat_block):
+    """The compiled PSF pass against OpenCV's sepFilter2D (the beam across lines, each pulse component
+    along them, zero borders) and the analytic signal's magnitude averaged over each output row's
+    samples: bit-identical where OpenCV runs its AVX2/FMA3 code (this pass copies its arithmetic)."""
+    sim = fat_block
+    rf = np.random.default_rng(3).standard_normal((sim.n_display, PROBE.columns, 2)).astype(np.float32)
+    rf[:, :7] = 0.0   # lines in air
+    by_re, by_im = (cv2.sepFilter2D(rf, -1, sim.lateral, pulse, borderType=cv2.BORDER_CONSTANT)
+                    for pulse in (sim.axial_re, sim.axial_im))
+    magnitude = np.sqrt((by_re[..., 0] - by_im[..., 1]) ** 2 + (by_im[..., 0] + by_re[..., 1]) ** 2)
+    factor = sim.params.oversampling
+    expected = np.zeros((PROBE.rows, PROBE.columns), np.float32)
+    for k in range(factor):
+        expected += magnitude[k::factor]
+    expected *= np.float32(1.0 / factor)
+    features = cv2.getCPUFeaturesLine()
+    if "*AVX2 " in features and "*AVX512-SKX?" in features:
+        np.testing.assert_array_equal(sim.envelope(rf), expected)
+    else:
+        np.testing.assert_allclose(sim.envelope(rf), expected, rtol=1e-5, atol=1e-7)
 
 
 def test_speckle_is_stable_and_electronic_noise_is_not(fat_block):
