@@ -368,8 +368,11 @@ def _reflectivity(labels, origin, inv_spacing, sample_depth, speed, impedance, a
                     scale = thickness[i] / (zd[i + 1] - zd[i])
             if i == n_layers:
                 break  # beyond the sampled column
+            # The layer's samples end at the first one at or below its bottom: estimated, then exact.
             bottom = zd[i + 1]
-            end = n + 1
+            end = max(n + 1, int(min(bottom / dz, n_display)))
+            while end > n + 1 and sample_depth[end - 1] >= bottom:
+                end -= 1
             while end < n_display and sample_depth[end] < bottom:
                 end += 1
             if lab != prev:
