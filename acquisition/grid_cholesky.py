@@ -44,6 +44,11 @@ LEAF_SIZE = 16  # a rectangle of at most this many unknowns is one dense block (
 # (r + dr, c + dc); each edge is stored once, at its lower-right end for k < 3 and lower-left for k = 3.
 DIRECTIONS = ((0, -1, 0), (1, 0, -1), (2, -1, -1), (3, 1, -1))
 _NJIT = dict(cache=True, nogil=True, boundscheck=False, fastmath=True)
+# The panel kernels' sums of products keep their written order (fastmath without 'reassoc'): the order
+# LLVM picks for them depends on the code around them (where they are inlined), and that differed
+# between a process compiling the kernels and one loading them from numba's cache (solutions up to
+# 6e-12 apart, so scans were not reproducible from one process to the next).
+_NJIT_ORDERED = dict(_NJIT, fastmath={"nnan", "ninf", "nsz", "arcp", "contract", "afn"})
 # Workspace offsets and grid indices are unsigned: numba then skips its negative-index wrap-around in
 # the kernels' inner loops (measured: the extend-adds 0.82 -> 0.40 ms, the backward 0.49 -> 0.37 ms).
 _INDEX = np.uint64
@@ -336,7 +341,7 @@ def _factor_columns(work, start, s, f):
     return True
 
 
-@numba.njit(**_NJIT)
+@numba.njit(**_NJIT_ORDERED)
 def _factor_panel(columns, first, end, f):
     """Factor columns first..end - 1 of an f-row front, every earlier column already subtracted from them.
     Four columns (a whole panel) in one pass over the rows (:func:`_factor_four`); fewer right-looking,
@@ -364,7 +369,7 @@ def _factor_panel(columns, first, end, f):
     return True
 
 
-@numba.njit(**_NJIT)
+@numba.njit(**_NJIT_ORDERED)
 def _factor_four(columns, j, f):
     """Factor columns j..j + 3 of an f-row front (earlier columns already subtracted): the 4 x 4 diagonal
     block by scalars, then every row below it in one loop (a row's four values by forward substitution)."""

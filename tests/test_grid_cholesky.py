@@ -4,6 +4,11 @@ spanning five decades like the confidence maps' graphs."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numba
 import numpy as np
 import pytest
@@ -48,6 +53,33 @@ def test_solves_like_scipy(shape):
     x = GridCholesky(shape).solve(diagonal, conductances, rhs)
     assert x.shape == shape
     assert np.abs(x - expected).max() <= 1e-9 * np.abs(expected).max()
+
+
+@pytest.mark.slow
+def test_a_solution_is_the_same_whether_numba_compiled_the_kernels_or_loaded_them(tmp_path):
+    # three processes on one cache folder: the first compiles every kernel, the second loads them all,
+    # the third compiles the factorisation anew against its callees loaded from the cache
+    shape = (60, 45)
+    rng = np.random.default_rng(3)
+    diagonal, conductances = laplacian_system(shape, rng)
+    np.savez(tmp_path / "system.npz", d=diagonal, c=conductances, r=rng.standard_normal(shape))
+    code = ("import sys, numpy as np\n"
+            "from acquisition.grid_cholesky import GridCholesky\n"
+            "z = np.load(sys.argv[1])\n"
+            "np.save(sys.argv[2], GridCholesky(z['d'].shape).solve(z['d'], z['c'], z['r']))")
+    cache = tmp_path / "numba"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    root = Path(__file__).resolve().parents[1]
+    solutions = []
+    for run in range(3):
+        if run == 2:
+            for entry in cache.rglob("grid_cholesky._factor-*"):
+                entry.unlink()
+        out = tmp_path / f"x{run}.npy"
+        subprocess.run([sys.executable, "-c", code, str(tmp_path / "system.npz"), str(out)], env=env, cwd=root,
+                       check=True)
+        solutions.append(np.load(out))
+    assert all(np.array_equal(x, solutions[0]) for x in solutions[1:])
 
 
 def test_refactoring_the_same_layout_gives_each_matrix_its_own_solution():
