@@ -38,6 +38,7 @@ ultrasound simulator.
 from __future__ import annotations
 
 import ctypes
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -98,8 +99,8 @@ class ContactState:
 
     @property
     def normal_force_n(self) -> float:
-        """Magnitude of the total contact force, N."""
-        return float(np.linalg.norm(self.force_phantom_n))
+        """Magnitude of the total contact force, N (np.linalg.norm's operations: sqrt of f.dot(f))."""
+        return math.sqrt(self.force_phantom_n.dot(self.force_phantom_n))
 
 
 def flat_punch_force(indentation_m: float, contact_area_m2: float, params: ContactParams) -> float:

@@ -82,6 +82,7 @@ class MujocoRobot:
         self._step = None if contact is None else ContactStepper(scene.model, scene.data, scene.probe_body,
                                                                  contact.buffers)
         self._tissue = (None, None, None)          # base_T_phantom, its rotation and translation (contiguous)
+        self._measured = (scene.data.qpos, scene.data.actuator_force)   # views of the data's arrays, looked up once
 
     @property
     def contact(self) -> ContactState | None:
@@ -98,8 +99,8 @@ class MujocoRobot:
         return float(self.scene.data.time)
 
     def read(self) -> JointMeasurement:
-        d = self.scene.data
-        return JointMeasurement(float(d.time), d.qpos.copy(), d.actuator_force.copy(), self._tau_ext.copy())
+        qpos, actuator_force = self._measured
+        return JointMeasurement(float(self.scene.data.time), qpos.copy(), actuator_force.copy(), self._tau_ext.copy())
 
     def command(self, tau: np.ndarray) -> None:
         if self._step is None:

@@ -348,7 +348,7 @@ class ClosedLoopScan:
                  "phase": int(phase), "s_m": s_m, "image_valid": src.valid, "tracking_valid": tracking_valid,
                  "dz_m": dz, "dtheta_rad": dtheta, "adj_x_m": adj_x, "adj_z_m": adj_z, "adj_theta_rad": adj_theta,
                  "servo_limited": limited, "contact_force_n": session.contact_force_n(),
-                 "contact_fraction": float(np.mean(src.coupled)),
+                 "contact_fraction": np.count_nonzero(src.coupled) / len(src.coupled),   # np.mean's bits
                  "arm_bed_clearance_m": self._clearance.distance_m, "arm_bed_link": self._clearance.link}
-        frame.update(dict(zip(FEATURE_NAMES, f.as_array())))
+        frame.update({name: getattr(f, name) for name in FEATURE_NAMES})
         return frame

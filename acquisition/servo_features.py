@@ -36,11 +36,8 @@ class ServoFeatures:
     c_mean: float        # mean confidence of the top section, [0, 1]
     e_c: float           # c_set - c_mean
 
-    def as_array(self) -> np.ndarray:
-        """(mu_x_m, mu_z_m, e_theta_rad, c_mean, e_c), shape (5,), the order of :data:`FEATURE_NAMES`."""
-        return np.array([self.mu_x_m, self.mu_z_m, self.e_theta_rad, self.c_mean, self.e_c])
 
-
+# The features a frame records (scan.h5), fields of :class:`ServoFeatures`.
 FEATURE_NAMES = ("mu_x_m", "mu_z_m", "e_theta_rad", "c_mean", "e_c")
 
 
