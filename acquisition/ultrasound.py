@@ -262,22 +262,54 @@ def _add_scatter(rf, c, p, direction, rows, t_m, weight, occupancy_, gain, m, in
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _layers(column, n_u, n_support, du, compliance, label, start, thickness, layer_compliance):
-    """Cut the column's first ``n_u`` samples into layers: runs of one label, the support (sample
-    ``n_support`` on) starting a layer of its own. Fills each layer's label, first sample (``start`` has
-    one entry more: the end), thickness (m) and compliance; returns (layers, layers above the support)."""
+def _layers(column, n_u, first_tissue, support_limit, du, compliance, change, label, start, thickness,
+            layer_compliance):
+    """Cut the column's first ``n_u`` samples into layers: runs of one label, the support starting a layer
+    of its own. The support starts at the first air or bone sample from ``first_tissue`` on, at sample
+    ``support_limit`` (<= n_u) at the latest. Fills each layer's label, first sample (``start`` has one
+    entry more: the end), thickness (m) and compliance; returns (layers, layers above the support).
+
+    The runs come from a byte mask of label changes (``change``: uint8 scratch, a multiple of 8 long,
+    at least n_u), computed in one loop the compiler vectorises and read 8 bytes at a time, most of
+    which hold no change; the support is then looked for run by run."""
+    change[0] = 1
+    for m in range(n_u - 1):
+        change[m + 1] = column[m + 1] != column[m]
+    for k in range(n_u, 8 * ((n_u + 7) // 8)):
+        change[k] = 0
+    words = change.view(np.uint64)
     n_layers = 0
-    above_support = 0
-    for k in range(n_u):
-        if k == 0 or column[k] != column[k - 1] or k == n_support:
-            if k == n_support:
-                above_support = n_layers
-            label[n_layers] = column[k]
-            start[n_layers] = k
-            n_layers += 1
+    for w in range((n_u + 7) // 8):
+        if words[w] != 0:
+            for k in range(8 * w, 8 * w + 8):
+                if change[k]:
+                    label[n_layers] = column[k]
+                    start[n_layers] = k
+                    n_layers += 1
     start[n_layers] = n_u
-    if n_support >= n_u:
-        above_support = n_layers
+    n_support = support_limit
+    for i in range(n_layers):
+        if start[i + 1] <= first_tissue:
+            continue
+        top = max(start[i], first_tissue)
+        if top >= support_limit:
+            break
+        if label[i] == AIR or label[i] == BONE:
+            n_support = top
+            break
+    above_support = n_layers
+    for i in range(n_layers):
+        if start[i] == n_support:
+            above_support = i
+            break
+        if start[i + 1] > n_support:   # the support starts inside layer i: split it there
+            for j in range(n_layers, i, -1):
+                start[j + 1] = start[j]
+                label[j] = label[j - 1]
+            start[i + 1] = n_support
+            n_layers += 1
+            above_support = i + 1
+            break
     for i in range(n_layers):
         thickness[i] = (start[i + 1] - start[i]) * du
         layer_compliance[i] = compliance[label[i]]
@@ -288,7 +320,7 @@ def _layers(column, n_u, n_support, du, compliance, label, start, thickness, lay
 def _reflectivity(labels, origin, inv_spacing, sample_depth, speed, impedance, attenuation_step, amplitude,
                   occupancy_, scatter_gain, compliance, points, direction, indentation, gel_gap_m, tolerance_m, dz,
                   n_material, support_depth_m, max_strain, inv_cell, seed, c0, two_k0, lens_rows, lens_echo,
-                  rf, coupled, stress, column, flat, label, start, thickness, layer_compliance, strain, zd,
+                  rf, coupled, stress, column, flat, change, label, start, thickness, layer_compliance, strain, zd,
                   rows, t_m, weight, occupied, gain_m, s_re, s_im):
     """Complex reflectivity (rf: (N, C, 2) real and imaginary parts) of every scan line, before the PSF;
     rf, coupled (C,) and stress (C,) are zero on entry.
@@ -296,8 +328,9 @@ def _reflectivity(labels, origin, inv_spacing, sample_depth, speed, impedance, a
     The material column and the display are sampled at the same step ``dz`` (m); ``sample_depth``
     (n_material,) is (k + 1/2) dz, material sample k's centre below the skin. ``lens_rows``,
     ``lens_echo``: each front label's lens ringing (:func:`lens_reverberations`). The remaining arguments
-    are scratch buffers: column, flat (n_material,); label, start, thickness, layer_compliance, strain, zd
-    (n_material + 1,) per layer; rows, t_m, weight, occupied, gain_m, s_re, s_im (N,) per display sample.
+    are scratch buffers: column, flat (n_material,); change (n_material rounded up to a multiple of 8);
+    label, start, thickness, layer_compliance, strain, zd (n_material + 1,) per layer; rows, t_m, weight,
+    occupied, gain_m, s_re, s_im (N,) per display sample.
     """
     du = dz
     n_display = rf.shape[0]
@@ -329,13 +362,9 @@ def _reflectivity(labels, origin, inv_spacing, sample_depth, speed, impedance, a
         for k in range(first_tissue):
             column[k] = lead
         # The support: where the beam leaves the tissue or meets bone, at most support_depth_m deep.
-        n_support = min(int(support_depth_m / du) + 1, n_u)
-        for k in range(first_tissue, n_support):
-            if column[k] == AIR or column[k] == BONE:
-                n_support = k
-                break
-        n_layers, above_support = _layers(column, n_u, n_support, du, compliance, label, start, thickness,
-                                          layer_compliance)
+        support_limit = min(int(support_depth_m / du) + 1, n_u)
+        n_layers, above_support = _layers(column, n_u, first_tissue, support_limit, du, compliance, change, label,
+                                          start, thickness, layer_compliance)
         stress[c] = strain_profile(layer_compliance[:n_layers], thickness[:n_layers], above_support, delta,
                                    max_strain, strain[:n_layers])
         # Display depth (what the scanner assumes from the echo time) of each layer's top, down to the
@@ -620,6 +649,7 @@ class UltrasoundSimulator:
                                                              self.two_k0, n_display)
         layer = n_material + 1
         self._scratch = (np.zeros(n_material, np.uint8), np.zeros(n_material, np.int32),
+                         np.zeros(8 * ((n_material + 7) // 8), np.uint8),
                          np.zeros(layer, np.uint8), np.zeros(layer, np.int64), np.zeros(layer), np.zeros(layer),
                          np.zeros(layer), np.zeros(layer + 1),
                          np.zeros(n_display, np.int64), np.zeros(n_display), np.zeros(n_display), np.zeros(n_display),

@@ -14,7 +14,7 @@ import trimesh
 from acquisition.confidence import confidence_map
 from acquisition.probe import ProbeParams
 from acquisition.speckle import scatterer_field
-from acquisition.tissue import LABEL, TissueModel
+from acquisition.tissue import LABEL, TISSUE_NAMES, TissueModel
 from acquisition.tissue_properties import default_tissue_properties
 from acquisition.ultrasound import UltrasoundError, UltrasoundParams, UltrasoundSimulator
 from pipeline import se3
@@ -305,6 +305,43 @@ def test_display_grey_levels_are_numpy_log10f_ones(fat_block):
         for seed in range(3):
             np.testing.assert_array_equal(sim.display(envelope, np.random.default_rng(seed)),
                                           numpy_display(envelope, np.random.default_rng(seed)))
+
+
+def test_layers_are_the_per_sample_cut():
+    """The run-mask layer cut against the per-sample one: runs of one label, the support (the first air or
+    bone sample from the first tissue sample on, at the limit at the latest) starting a layer of its own,
+    also inside a run; random columns of air, gel, skin, fat and bone."""
+    from acquisition.ultrasound import _layers
+
+    def per_sample(column, n_u, first_tissue, limit):
+        n_support = next((k for k in range(first_tissue, limit) if column[k] in (LABEL["air"], LABEL["bone"])),
+                         limit)
+        labels, starts, above = [], [], len(column)
+        for k in range(n_u):
+            if k == 0 or column[k] != column[k - 1] or k == n_support:
+                above = len(labels) if k == n_support else above
+                labels.append(column[k])
+                starts.append(k)
+        return labels, starts + [n_u], len(labels) if n_support >= n_u else above
+
+    rng = np.random.default_rng(11)
+    values = np.array([LABEL[name] for name in ("air", "gel", "skin", "fat", "bone")], np.uint8)
+    n = 300
+    compliance = np.arange(1.0, 1.0 + len(TISSUE_NAMES))
+    scratch = [np.zeros(n + 1, np.uint8), np.zeros(n + 2, np.int64), np.zeros(n + 1), np.zeros(n + 1)]
+    change = np.zeros(8 * ((n + 7) // 8), np.uint8)
+    for _ in range(2000):
+        column = np.repeat(rng.choice(values, 40), rng.integers(1, 25, 40))[:n].astype(np.uint8)
+        n_u = int(rng.integers(1, len(column) + 1))
+        first_tissue = int(rng.integers(0, n_u))
+        limit = int(rng.integers(0, n_u + 1))
+        layers, above = _layers(column, n_u, first_tissue, limit, 0.5, compliance, change, *scratch)
+        labels, starts, expected_above = per_sample(column, n_u, first_tissue, limit)
+        assert (layers, above) == (len(labels), expected_above)
+        np.testing.assert_array_equal(scratch[0][:layers], labels)
+        np.testing.assert_array_equal(scratch[1][:layers + 1], starts)
+        np.testing.assert_array_equal(scratch[2][:layers], np.diff(starts) * 0.5)
+        np.testing.assert_array_equal(scratch[3][:layers], compliance[labels])
 
 
 def _layered_column(spacing: float) -> TissueModel:
