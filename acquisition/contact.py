@@ -110,8 +110,9 @@ def flat_punch_force(indentation_m: float, contact_area_m2: float, params: Conta
 
 
 def scanline_indentation(state: ContactState) -> np.ndarray:
-    """Indentation of the tissue under each scan line (m), the mean over the elevation points, (columns,)."""
-    return state.penetration_m.mean(axis=1)
+    """Indentation of the tissue under each scan line (m), the mean over the elevation points, (columns,)
+    (np.mean's sum and division without its dispatch)."""
+    return state.penetration_m.sum(axis=1) / state.penetration_m.shape[1]
 
 
 def flange_wrench(base_T_flange: np.ndarray, base_T_phantom: np.ndarray, base_T_probe: np.ndarray,

@@ -119,13 +119,15 @@ def frame_fields(probe: ProbeParams) -> dict:
 
 
 def tracking_noise(rng: np.random.Generator, sigma_m: float, sigma_rad: float) -> np.ndarray:
-    """A small rigid error: per-axis Gaussian translation (m) and rotation vector (rad). (4, 4)."""
-    return se3.make(_rotvec_matrix(rng.normal(0.0, sigma_rad, 3).tolist()), rng.normal(0.0, sigma_m, 3))
+    """A small rigid error: per-axis Gaussian rotation vector (rad), then translation (m). (4, 4)."""
+    r0, r1, r2 = _rotvec_rows(rng.normal(0.0, sigma_rad, 3).tolist())
+    tx, ty, tz = rng.normal(0.0, sigma_m, 3).tolist()
+    return np.array([[*r0, tx], [*r1, ty], [*r2, tz], [0.0, 0.0, 0.0, 1.0]])
 
 
-def _rotvec_matrix(rotvec: list[float]) -> np.ndarray:
-    """The rotation matrix (3, 3) of a rotation vector (rad): scipy's ``Rotation.from_rotvec(v).as_matrix()``
-    operation for operation (the same bits: checked on 4e5 vectors), in 3 us instead of 20."""
+def _rotvec_rows(rotvec: list[float]) -> tuple[tuple[float, float, float], ...]:
+    """The rows of the rotation matrix (3 x 3) of a rotation vector (rad): scipy's
+    ``Rotation.from_rotvec(v).as_matrix()`` operation for operation (the same bits: checked on 4e5 vectors)."""
     x, y, z = rotvec
     angle = math.sqrt(x * x + y * y + z * z)
     if angle <= 1e-3:
@@ -136,9 +138,9 @@ def _rotvec_matrix(rotvec: list[float]) -> np.ndarray:
     qx, qy, qz, qw = scale * x, scale * y, scale * z, math.cos(angle / 2)
     x2, y2, z2, w2 = qx * qx, qy * qy, qz * qz, qw * qw
     xy, zw, xz, yw, yz, xw = qx * qy, qz * qw, qx * qz, qy * qw, qy * qz, qx * qw
-    return np.array([[x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
-                     [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
-                     [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2]])
+    return ((x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)),
+            (2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)),
+            (2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2))
 
 
 class ClosedLoopScan:
@@ -287,7 +289,7 @@ class ClosedLoopScan:
                           ("contact", "contact_fraction")):
             s[name].append(float(frame[key]))
         pressed = frame["indentation_m"][frame["coupled"]]
-        s["indentation_m"].append(float(np.mean(np.maximum(pressed, 0.0))) if len(pressed) else 0.0)
+        s["indentation_m"].append(float(np.maximum(pressed, 0.0).sum() / len(pressed)) if len(pressed) else 0.0)
         self._lag_poses[0].append(frame["ground_truth/base_T_probe"])
         self._lag_poses[1].append(frame["base_T_vs"])
 
