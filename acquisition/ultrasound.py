@@ -54,8 +54,9 @@ AIR, GEL, BONE = LABEL["air"], LABEL["gel"], LABEL["bone"]
 SKIN_SMOOTHING_VOXELS = 0.8  # Gaussian sigma of the smoothed skin indicator, voxels
 OCCUPANCY_PAD = int(math.ceil(3.0 * SKIN_SMOOTHING_VOXELS))   # air voxels around the smoothed indicator
 _SMOOTHED: dict[int, tuple[weakref.ref, np.ndarray]] = {}     # id(labels) -> (labels, its smoothed indicator)
-_LN2, _INV_LN10, _SQRT2 = math.log(2.0), 1.0 / math.log(10.0), math.sqrt(2.0)
-_MANTISSA_STEP = 2.0 ** -23   # float32 mantissa unit
+_LN2, _INV_LN10, _SQRT2 = (np.float32(v) for v in (math.log(2.0), 1.0 / math.log(10.0), math.sqrt(2.0)))
+_THIRD, _FIFTH, _SEVENTH, _NINTH = (np.float32(1.0 / k) for k in (3, 5, 7, 9))
+_MANTISSA_STEP = np.float32(2.0 ** -23)   # float32 mantissa unit
 
 
 class UltrasoundError(ValueError):
@@ -516,18 +517,20 @@ def _psf_envelope(rf, lateral, axial_re, axial_im, beam, by_re, by_im, out):
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
 def _log10_near(bits):
-    """log10 of the positive normal float32 with bit pattern ``bits`` (int32), float64, within 3.1e-10 of
-    the exact value: the exponent and the mantissa m apart (m in [sqrt(1/2), sqrt(2)), exact in float64), ln m
-    by the atanh series 2 s (1 + s^2/3 + ... + s^8/9), s = (m - 1) / (m + 1), |s| < 0.172. Integer and
-    float arithmetic only: the compiler vectorises it (log10f, a library call, it cannot)."""
-    exponent = float(((bits >> 23) & 0xFF) - 127)
-    m = 1.0 + float(bits & 0x7FFFFF) * _MANTISSA_STEP
+    """log10 of the positive normal float32 with bit pattern ``bits`` (int32), in float32 (within 4.9e-6 of
+    the exact value for x in [1e-30, 1e6], 1.4e-6 in [1e-10, 1.1]): the exponent and the mantissa m
+    apart (m in [sqrt(1/2), sqrt(2)), exact), ln m by the atanh series 2 s (1 + s^2/3 + ... + s^8/9),
+    s = (m - 1) / (m + 1), |s| < 0.172. Integer and float32 arithmetic only: the compiler vectorises it
+    eight lanes wide (log10f, a library call, it cannot)."""
+    exponent = np.float32(((bits >> 23) & 0xFF) - 127)
+    m = np.float32(1.0) + np.float32(bits & 0x7FFFFF) * _MANTISSA_STEP
     if m > _SQRT2:
-        m *= 0.5
-        exponent += 1.0
-    s = (m - 1.0) / (m + 1.0)
+        m *= np.float32(0.5)
+        exponent += np.float32(1.0)
+    one = np.float32(1.0)
+    s = (m - one) / (m + one)
     s2 = s * s
-    ln_m = 2.0 * s * (1.0 + s2 * (1.0 / 3.0 + s2 * (1.0 / 5.0 + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0)))))
+    ln_m = np.float32(2.0) * s * (one + s2 * (_THIRD + s2 * (_FIFTH + s2 * (_SEVENTH + s2 * _NINTH))))
     return (exponent * _LN2 + ln_m) * _INV_LN10
 
 
@@ -536,13 +539,14 @@ def _log_compress(envelope, noise, noise_power, tgc_db, dynamic_range_db, level,
     """The display's grey levels (R, C) uint8 into ``out``: power = noise * noise_power + envelope^2
     (float32, at least 1e-30), dB = 10 log10(power) + tgc_db (R, 1), grey = (dB + dynamic_range_db) * 255 /
     dynamic_range_db clipped to [0, 255] and truncated, every step in float32 as NumPy does it with
-    log10f. The logarithm comes from :func:`_log10_near` instead (3.1e-10 from the exact one), and
-    log10f is called only for the pixels whose grey level from it lies within 1e-3 of an integer: log10f
-    differs from it by at most 1.0e-6 (every float32 power in [1e-30, 1e6] checked), which with the
-    float32 steps' roundings moves a grey level by less than 1.2e-4, so every other pixel truncates to
-    the same integer. ``level`` (R, C) float32 scratch."""
+    log10f. The logarithm comes from :func:`_log10_near` instead, and log10f is called only for the
+    pixels whose grey level from it lies within 1e-3 of an integer: log10f differs from it by at most
+    5.7e-6 (every float32 power in [1e-30, 1e6] checked; 1.4e-6 in [1e-10, 1.1], where the default
+    display is not saturated), which with both ways' float32 roundings moves a grey level by less than
+    5e-4 (2.1e-4 there), so every other pixel truncates to the same integer. ``level`` (R, C) float32
+    scratch."""
     rows, columns = envelope.shape
-    ten, tiny = np.float32(10.0), np.float32(1e-30)
+    ten, tiny, one, margin = np.float32(10.0), np.float32(1e-30), np.float32(1.0), np.float32(1e-3)
     range_db, scale = np.float32(dynamic_range_db), np.float32(255.0 / dynamic_range_db)
     bits = level.view(np.int32)
     for r in range(rows):
@@ -552,15 +556,15 @@ def _log_compress(envelope, noise, noise_power, tgc_db, dynamic_range_db, level,
         tgc = tgc_db[r, 0]
         near = False
         for c in range(columns):   # the compiler vectorises this loop
-            grey = ((_log10_near(bits[r, c]) * 10.0 + tgc) + range_db) * scale
+            grey = ((_log10_near(bits[r, c]) * ten + tgc) + range_db) * scale
             whole = np.floor(grey)
-            near |= (grey - whole < 1e-3) | (whole + 1.0 - grey < 1e-3)
-            out[r, c] = np.uint8(min(max(whole, 0.0), 255.0))
+            near |= (grey - whole < margin) | (whole + one - grey < margin)
+            out[r, c] = np.uint8(min(max(whole, np.float32(0.0)), np.float32(255.0)))
         if near:
             for c in range(columns):
-                grey = ((_log10_near(bits[r, c]) * 10.0 + tgc) + range_db) * scale
+                grey = ((_log10_near(bits[r, c]) * ten + tgc) + range_db) * scale
                 whole = np.floor(grey)
-                if grey - whole < 1e-3 or whole + 1.0 - grey < 1e-3:
+                if grey - whole < margin or whole + one - grey < margin:
                     exact = ((np.log10(level[r, c]) * ten + tgc) + range_db) * scale
                     out[r, c] = np.uint8(min(max(exact, np.float32(0.0)), np.float32(255.0)))
 
