@@ -270,7 +270,8 @@ class SaipController:
                                            params.tank_max_energy_j], model.model.gravity.linear])
         self._switches = (params.energy_limit, params.power_limit, params.tanks, params.compensate_gravity)
         self._zero = np.zeros(7)
-        self._pinocchio = (model.model, model.data, model.probe_frame, model.data.oMf)   # looked up once
+        # looked up once: the frame placements, and M and Ag as views of the data (crba rewrites them in place)
+        self._pinocchio = (model.model, model.data, model.probe_frame, model.data.oMf, model.data.M, model.data.Ag)
         self.state: SaipState | None = None
         # q_prev, the torque held through the tanks, the tank energies, their cumulative outflow to the joints
         # and inflow (before the cap), J: the step's kernel books them in place
@@ -302,7 +303,7 @@ class SaipController:
         if not finite:
             raise ValueError("SaipController.step: the measured q or the desired pose contains NaN or inf; "
                              "check the measurement and the reference trajectory")
-        m, d, frame, placements = self._pinocchio
+        m, d, frame, placements, M_upper, Ag = self._pinocchio
         pin.crba(m, d, q, pin.Convention.WORLD)      # M (upper triangle), joint Jacobians, Ag
         nle = pin.rnea(m, d, q, dq, self._zero)      # C(q, dq) dq + g(q)
         pin.updateFramePlacement(m, d, frame)
@@ -317,7 +318,7 @@ class SaipController:
             V_ns = 0.5 * p.nullspace_stiffness_nm_per_rad * float(e_n @ e_n)
         tau, T, lam, beta, motion_power, controller_power, V, wrench = _saip_step(
             q, dq, self._books, base_T_desired, base_T_probe, *self._co_stiffness, nullspace, V_ns, tau_ns, J,
-            d.M, nle, d.Ag, self._joint, self._constants, *self._switches)
+            M_upper, nle, Ag, self._joint, self._constants, *self._switches)
         self.state = SaipState(time_s, T, lam * V, T + lam * V, motion_power, controller_power, lam, beta,
                                self.tank_energy.copy(), tau, dq, base_T_probe, wrench)
         return tau
