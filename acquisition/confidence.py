@@ -32,6 +32,16 @@ from pipeline.errors import InputError
 EPS = float(np.finfo(np.float64).eps)  # the reference's guard in its min-max normalisations
 CONDUCTANCE_FLOOR = 1e-5  # added to every edge conductance by the reference (its "10e-6")
 _NJIT = dict(cache=True, nogil=True, boundscheck=False, fastmath=True)
+# The exponential's flags: no 'reassoc' (LLVM may then not reorder its sums, so the bits are the same
+# whether numba compiled the kernel or loaded it from its cache; see acquisition.grid_cholesky), no
+# 'nnan' / 'ninf' (the exponents hold -inf off the image)
+_NJIT_EXP = dict(_NJIT, fastmath={"nsz", "arcp", "contract", "afn"})
+# exp(x) + CONDUCTANCE_FLOOR == CONDUCTANCE_FLOOR in float64 for x below this (exp(-60) = 8.8e-27 is
+# under half an ulp of the floor, 8.5e-22), so the exponentials there are taken as 0.
+_EXP_ZERO_BELOW = -60.0
+_LOG2_E = 1.4426950408889634
+_LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10   # fdlibm's split of ln 2
+_ROUNDING_SHIFT = 1.5 * 2.0 ** 52   # (x + shift) - shift rounds x to an integer
 
 
 class ConfidenceInputError(InputError):
@@ -76,6 +86,7 @@ class ConfidenceMapper:
         self.alpha, self.beta, self.gamma = float(alpha), float(beta), float(gamma)
         self._cholesky: GridCholesky | None = None  # and the buffers below, for the last frame shape
         self._conductances = self._degree = self._source = np.zeros((0, 0))
+        self._exp_scales = np.zeros(0, np.int64)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         """The (H, W) confidence map of ``image`` (see :func:`confidence_map`)."""
@@ -86,7 +97,9 @@ class ConfidenceMapper:
             self._conductances = np.zeros((4, height, width))
             self._degree = np.zeros((height, width))
             self._source = np.zeros((height - 2, width))
-        _conductances(scaled, self.alpha, self.beta, self.gamma, self._conductances, self._degree, self._source)
+            self._exp_scales = np.zeros(self._conductances.size, np.int64)
+        _conductances(scaled, self.alpha, self.beta, self.gamma, self._conductances, self._degree, self._source,
+                      self._exp_scales)
         out = np.empty((height, width))
         out[0] = 1.0
         out[-1] = 0.0
@@ -118,17 +131,17 @@ def _checked(image) -> np.ndarray:
     return (a - lo) / (a.max() - lo + EPS)
 
 
-def _conductances(scaled, alpha, beta, gamma, conductances, degree, source):
+def _conductances(scaled, alpha, beta, gamma, conductances, degree, source, exp_scales):
     """The reference's edge conductances of the (H, W) image ``scaled`` (in [0, 1]).
 
     conductances (4, H, W): [k, r, c] joins (r, c) to (r + dr, c + dc) for (k, dr, dc) in
     :data:`acquisition.grid_cholesky.DIRECTIONS` (vertical, horizontal, two diagonals), 0 where that
     neighbour is off the image; degree (H, W): each pixel's summed conductance; source (H - 2, W): the
-    conductance of each unknown of the first unknown row to the source row (the right-hand side).
-    The exponentials are NumPy's (SIMD, ~7x faster here than numba's scalar calls to libm).
+    conductance of each unknown of the first unknown row to the source row (the right-hand side);
+    exp_scales: (4 H W,) int64 scratch for :func:`_exp_nonpositive`.
     """
     _edge_exponents(scaled, alpha, beta, gamma, conductances)
-    np.exp(conductances, out=conductances)
+    _exp_nonpositive(conductances, exp_scales)
     _degrees(conductances, degree, source)
 
 
@@ -170,6 +183,43 @@ def _edge_exponents(scaled, alpha, beta, gamma, exponents):
         _scale(exponents[1, r, 1:], slope, penalty)
         if r < h - 1:
             _scale(exponents[3, r, 1:], slope, penalty)
+
+
+@numba.njit(**_NJIT_EXP)
+def _exp_nonpositive(values, scales):
+    """values = exp(values) in place, for a C-contiguous array of values <= 0 or -inf, within 1 ulp of
+    np.exp; 0 below _EXP_ZERO_BELOW. ``scales``: int64 scratch of values.size.
+
+    A vector loop (4 values per AVX2 instruction): x = k ln 2 + r, |r| <= ln 2 / 2, exp(r) by its Taylor
+    polynomial to degree 13 (truncation < 1e-17), 2^k built in ``scales``' bits. NumPy's float64 exp is
+    scalar libm on AVX2 (it has a SIMD one for AVX-512 only): 0.30 ms for a 145 x 100 image's 58 000
+    exponentials there, this 0.09 ms.
+    """
+    flat = values.reshape(values.size)
+    scale = scales.view(np.float64)
+    for i in range(len(flat)):
+        k = (max(flat[i], _EXP_ZERO_BELOW) * _LOG2_E + _ROUNDING_SHIFT) - _ROUNDING_SHIFT
+        scales[i] = np.int64(np.int32(k) + 1023) << 52
+    for i in range(len(flat)):
+        x = flat[i]
+        clamped = max(x, _EXP_ZERO_BELOW)
+        k = (clamped * _LOG2_E + _ROUNDING_SHIFT) - _ROUNDING_SHIFT
+        r = (clamped - k * _LN2_HI) - k * _LN2_LO
+        p = 1.0 / 6227020800.0
+        p = p * r + 1.0 / 479001600.0
+        p = p * r + 1.0 / 39916800.0
+        p = p * r + 1.0 / 3628800.0
+        p = p * r + 1.0 / 362880.0
+        p = p * r + 1.0 / 40320.0
+        p = p * r + 1.0 / 5040.0
+        p = p * r + 1.0 / 720.0
+        p = p * r + 1.0 / 120.0
+        p = p * r + 1.0 / 24.0
+        p = p * r + 1.0 / 6.0
+        p = p * r + 0.5
+        p = p * r + 1.0
+        p = p * r + 1.0
+        flat[i] = p * scale[i] if x >= _EXP_ZERO_BELOW else 0.0
 
 
 @numba.njit(**_NJIT)

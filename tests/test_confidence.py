@@ -173,3 +173,17 @@ def test_bad_parameters_are_refused():
         ConfidenceMapper(beta=float("nan"))
     with pytest.raises(ConfidenceInputError, match="gamma"):
         ConfidenceMapper(gamma=-1.0)
+
+
+def test_exponential_is_numpys_within_an_ulp_and_zero_where_the_floor_absorbs_it():
+    from acquisition.confidence import _EXP_ZERO_BELOW, CONDUCTANCE_FLOOR, _exp_nonpositive
+    x = np.concatenate([np.linspace(-100.0, 0.0, 400_001), [-np.inf, -0.0, _EXP_ZERO_BELOW,
+                                                            np.nextafter(_EXP_ZERO_BELOW, -np.inf)]])
+    values = x.copy()
+    _exp_nonpositive(values, np.empty(values.size, np.int64))
+    expected = np.exp(x)
+    kept = x >= _EXP_ZERO_BELOW
+    assert np.all(np.abs(values[kept] - expected[kept]) <= np.spacing(expected[kept]))
+    assert np.all(values[~kept] == 0.0)
+    # where it is 0, NumPy's exponential vanishes in the floor all the same
+    assert np.array_equal(values + CONDUCTANCE_FLOOR, np.where(kept, values, expected) + CONDUCTANCE_FLOOR)
