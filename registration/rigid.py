@@ -4,10 +4,15 @@ Start from the assumed ``base_T_phantom`` (the plan's) or from a global alignmen
 RANSAC), then refine by point-to-plane ICP with a robust kernel over a coarse-to-fine schedule of
 correspondence distances: far correspondences pull the estimate into the basin, near ones with a
 tight kernel fix it without being dragged by outliers (deformed or mis-coupled points).
+
+open3d's ICP runs on one thread (:func:`one_open3d_thread`): it sums each iteration's normal equations
+by a TBB parallel reduction, whose partial sums join in whatever order the threads finish, so with two
+threads the same points and start gave registrations differing at rounding level from call to call.
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +36,18 @@ class RigidResult:
     inlier_rmse_m: float
     correspondence_m: float
     start: str
+
+
+@contextmanager
+def one_open3d_thread():
+    """Limit open3d to one thread (process-wide; on exit back to the count it allowed before), so that its
+    reductions add in a fixed order: the same input gives the same bits."""
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(previous)
 
 
 def point_cloud(points_m: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
@@ -63,7 +80,8 @@ def refine_point_to_plane(source: o3d.geometry.PointCloud, target: SkinTarget, m
     criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=max_iterations)
     for distance in schedule_m:
         estimation = reg.TransformationEstimationPointToPlane(robust_kernel(kernel, kernel_ratio * distance))
-        result = reg.registration_icp(source, target.cloud, distance, T, estimation, criteria)
+        with one_open3d_thread():
+            result = reg.registration_icp(source, target.cloud, distance, T, estimation, criteria)
         T = np.asarray(result.transformation)
     return T, result
 
@@ -71,9 +89,10 @@ def refine_point_to_plane(source: o3d.geometry.PointCloud, target: SkinTarget, m
 def point_to_point_icp(points_m: np.ndarray, target: SkinTarget, mri_T_base: np.ndarray,
                        correspondence_m: float = 0.02, max_iterations: int = 100) -> RigidResult:
     """Plain point-to-point ICP (least squares, one correspondence distance): the obvious alternative."""
-    result = reg.registration_icp(point_cloud(points_m), target.cloud, correspondence_m, np.asarray(mri_T_base, float),
-                                  reg.TransformationEstimationPointToPoint(),
-                                  reg.ICPConvergenceCriteria(1e-7, 1e-7, max_iterations))
+    with one_open3d_thread():
+        result = reg.registration_icp(point_cloud(points_m), target.cloud, correspondence_m,
+                                      np.asarray(mri_T_base, float), reg.TransformationEstimationPointToPoint(),
+                                      reg.ICPConvergenceCriteria(1e-7, 1e-7, max_iterations))
     return RigidResult(np.asarray(result.transformation), float(result.fitness), float(result.inlier_rmse),
                        correspondence_m, "assumed")
 

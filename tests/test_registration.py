@@ -10,7 +10,7 @@ import pytest
 
 from acquisition.probe import ProbeParams
 from pipeline import se3
-from registration import metrics
+from registration import metrics, rigid
 from registration.contact_points import ContactError, contact_points, face_points, line_coupling, shift_along_normals
 from registration.montecarlo import run_montecarlo
 from registration.register import RegisterParams, evaluate, register_scan, scan_contacts
@@ -194,3 +194,15 @@ def test_lines_without_a_valid_indentation_are_left_out(ellipsoid_case):
     kept = contact_points(scan, line_stride=1)
     assert kept.line.min() >= 50 and 0 < len(kept) < len(full)
     np.testing.assert_allclose(kept.points_m, full.points_m[full.line >= 50])
+
+
+def test_icp_gives_the_same_bits_on_every_call(ellipsoid_case, ellipsoid_target):
+    """Same points and start, same registration to the bit: with several threads open3d's ICP summed its
+    normal equations in whatever order its threads finished (results differed at rounding level)."""
+    contacts = _contacts(ellipsoid_case)
+    start = se3.make(se3.rotation_about(np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0), np.deg2rad(3.0)),
+                     np.array([0.002, -0.001, 0.003])) @ ellipsoid_case.true_base_T_phantom
+    source = rigid.point_cloud(contacts.points_m)
+    results = [rigid.refine_point_to_plane(source, ellipsoid_target, se3.inv(start))[0] for _ in range(6)]
+    for T in results[1:]:
+        assert np.array_equal(T, results[0]), np.abs(T - results[0]).max()
