@@ -4,15 +4,17 @@ One scan of a 40 mm stretch of the paper phantom's tilting section (path 1, the 
 every part the real loop runs: MuJoCo physics at 1 kHz with the probe-tissue contact every step, the
 SAIP controller on pinocchio every 5 ms behind the FRI-like interface, at 24 Hz the ultrasound frame
 (contact indentation and compression), its confidence map, the servo features and the servo, and every
-frame and control row appended to a ``scan.h5`` (flushed per frame) in a temporary directory, as
+frame and control row appended to a ``scan.h5`` (each frame in the file before the next) in a temporary directory, as
 ``rbus scan`` writes it (the recording, which ``rbus scan`` also writes, is not included).
 
 ``realtime_factor`` is simulated seconds over wall-clock seconds (median over the runs; the phases
 approach, descend, settle, scan, lift, retract and the final hold included); ``realtime_factor_cpu``
-the same over the process's CPU time, which other jobs on a shared machine disturb less.
-``breakdown_ms_per_sim_s`` splits the wall time per simulated second (of the fastest run), and
-``breakdown_cpu_ms_per_sim_s`` the main thread's CPU time (``time.thread_time``, median over the runs per
-part; what a shared machine disturbs least), into
+the same over the process's CPU time, which other jobs on a shared machine disturb less. Those runs
+are plain; each alternates with a timed run of the same scan, whose parts are wrapped in timers (their
+clock reads cost ~3 ms per simulated second): ``breakdown_ms_per_sim_s`` splits its wall time per
+simulated second (of the fastest timed run), and ``breakdown_cpu_ms_per_sim_s`` the main thread's CPU
+time (``time.thread_time``, median over the timed runs per part; what a shared machine disturbs least),
+into
 
 - ``physics``: MuJoCo stepping behind the FRI-like interface with the probe-tissue contact wrench every
   physics step (one compiled loop per control period, :class:`acquisition.contact.ContactStepper`),
@@ -83,8 +85,38 @@ def _setup(length_m: float, reference_confidence: bool):
     return truth, loop
 
 
-def _one_run(length_m: float, reference_confidence: bool = False) -> dict:
+def _one_run(length_m: float, reference_confidence: bool = False, timed: bool = True) -> dict:
+    """One scan of ``length_m``; ``timed``: with each part wrapped in a timer (the breakdown; the
+    wrappers' clock reads cost ~2.5 us each, ~3 ms per simulated second), else plain (the real-time factor)."""
     truth, loop = _setup(length_m, reference_confidence)
+    timers = _wrap_parts(loop) if timed else {}
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            writer = open_scan_file(Path(tmp) / "scan.h5", truth, {}, overwrite=True)
+            if timed:
+                timers["frames"], timers["rows"] = _Timed(writer.append_frame), _Timed(writer.append_control_rows)
+                writer.append_frame, writer.append_control_rows = timers["frames"], timers["rows"]
+            cpu0, thread0, t0 = time.process_time(), time.thread_time(), time.perf_counter()
+            result = scan_to_file(loop, writer)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+            thread_cpu = time.thread_time() - thread0
+    finally:
+        if timed:
+            acquisition.scan_loop.servo_features = timers["features"].fn
+    sim = result.duration_s
+    out = {"simulated_s": round(sim, 3), "wall_s": round(wall, 3), "realtime_factor": sim / wall,
+           "realtime_factor_cpu": sim / cpu, "frames": result.n_frames, "stop_reason": result.stop_reason}
+    if timed:
+        seconds = _parts({k: v.seconds for k, v in timers.items()}, wall)
+        cpu_seconds = _parts({k: v.cpu_seconds for k, v in timers.items()}, thread_cpu)
+        out.update({"breakdown_ms_per_sim_s": {k: round(v / sim * 1e3, 2) for k, v in seconds.items()},
+                    "breakdown_cpu_ms_per_sim_s": {k: round(v / sim * 1e3, 2) for k, v in cpu_seconds.items()},
+                    "storage_ms_per_frame": round(seconds["storage"] / max(1, result.n_frames) * 1e3, 3)})
+    return out
+
+
+def _wrap_parts(loop) -> dict[str, _Timed]:
+    """Wrap the loop's parts (physics, contact, SAIP, ultrasound, confidence, servo) in timers."""
     session, images = loop.session, loop.images
     fri, contact = session.fri, session.fri.contact_model
     timers = {"command": _Timed(fri.command), "contact": _Timed(contact.requery),
@@ -97,25 +129,7 @@ def _one_run(length_m: float, reference_confidence: bool = False) -> dict:
     images.confidence = timers["confidence"]
     # the servo features are a module global of the scan loop: timed while this scan runs
     timers["features"] = acquisition.scan_loop.servo_features = _Timed(acquisition.scan_loop.servo_features)
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            writer = open_scan_file(Path(tmp) / "scan.h5", truth, {}, overwrite=True)
-            timers["frames"], timers["rows"] = _Timed(writer.append_frame), _Timed(writer.append_control_rows)
-            writer.append_frame, writer.append_control_rows = timers["frames"], timers["rows"]
-            cpu0, thread0, t0 = time.process_time(), time.thread_time(), time.perf_counter()
-            result = scan_to_file(loop, writer)
-            wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
-            thread_cpu = time.thread_time() - thread0
-    finally:
-        acquisition.scan_loop.servo_features = timers["features"].fn
-    sim = result.duration_s
-    seconds = _parts({k: v.seconds for k, v in timers.items()}, wall)
-    cpu_seconds = _parts({k: v.cpu_seconds for k, v in timers.items()}, thread_cpu)
-    return {"simulated_s": round(sim, 3), "wall_s": round(wall, 3), "realtime_factor": sim / wall,
-            "realtime_factor_cpu": sim / cpu, "frames": result.n_frames, "stop_reason": result.stop_reason,
-            "breakdown_ms_per_sim_s": {k: round(v / sim * 1e3, 2) for k, v in seconds.items()},
-            "breakdown_cpu_ms_per_sim_s": {k: round(v / sim * 1e3, 2) for k, v in cpu_seconds.items()},
-            "storage_ms_per_frame": round(seconds["storage"] / max(1, result.n_frames) * 1e3, 3)}
+    return timers
 
 
 def _parts(s: dict, total: float) -> dict:
@@ -132,27 +146,29 @@ def run(repeat: int | None = None, quick: bool = False) -> dict:
     length = 0.015 if quick else 0.04
     note("warm-up scan (numba caches, 10 mm)")
     _one_run(0.01)
-    runs = []
-    for i in range(repeat):
-        runs.append(_one_run(length))
+    runs, timed = [], []
+    for i in range(repeat):   # plain and timed runs alternating
+        runs.append(_one_run(length, timed=False))
+        timed.append(_one_run(length))
         note(f"run {i + 1}/{repeat}: {runs[-1]['simulated_s']} s simulated in {runs[-1]['wall_s']} s "
-             f"(x{runs[-1]['realtime_factor']:.2f}; CPU x{runs[-1]['realtime_factor_cpu']:.2f})")
+             f"(x{runs[-1]['realtime_factor']:.2f}; CPU x{runs[-1]['realtime_factor_cpu']:.2f}); timed parts: "
+             f"x{timed[-1]['realtime_factor']:.2f}")
     note("baseline: the same loop with the reference (spsolve) confidence map")
     baseline = _one_run(length, reference_confidence=True)
     note(f"baseline: x{baseline['realtime_factor']:.2f}")
     median = statistics.median(r["realtime_factor"] for r in runs)
-    best = max(runs, key=lambda r: r["realtime_factor"])
+    best = max(timed, key=lambda r: r["realtime_factor"])
     return {
         "what": f"full closed loop, {length * 1e3:.0f} mm of the paper phantom's tilting section, path 1, PD servo: "
                 "1 kHz physics + contact, 5 ms SAIP, 24 Hz ultrasound + confidence + servo, scan.h5 written "
                 "(one core)",
         "realtime_factor": round(median, 3),
         "realtime_factor_cpu": round(statistics.median(r["realtime_factor_cpu"] for r in runs), 3),
-        "best_realtime_factor": round(best["realtime_factor"], 3),
+        "best_realtime_factor": round(max(r["realtime_factor"] for r in runs), 3),
         "simulated_s": runs[0]["simulated_s"],
         "frames": runs[0]["frames"],
         "breakdown_ms_per_sim_s": best["breakdown_ms_per_sim_s"],
-        "breakdown_cpu_ms_per_sim_s": {k: round(statistics.median(r["breakdown_cpu_ms_per_sim_s"][k] for r in runs), 2)
+        "breakdown_cpu_ms_per_sim_s": {k: round(statistics.median(r["breakdown_cpu_ms_per_sim_s"][k] for r in timed), 2)
                                        for k in best["breakdown_cpu_ms_per_sim_s"]},
         "storage_ms_per_frame": best["storage_ms_per_frame"],
         "baseline": "same loop, confidence maps by MONAI UltrasoundConfidenceMap (scipy spsolve per frame)",

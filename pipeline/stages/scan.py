@@ -107,7 +107,7 @@ def open_scan_file(path: str | Path, base_T_phantom: np.ndarray, attrs: dict, ov
 
 
 def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStream | None = None) -> ScanResult:
-    """Run ``loop``, appending every frame (flushed) and the control log to ``writer`` (and logging to
+    """Run ``loop``, appending every frame (in the file when appended) and the control log to ``writer`` (and logging to
     ``rec``); closes the writer, marking the scan complete. Control rows go to the writer in blocks, one
     per frame. If the physics becomes unstable (:class:`acquisition.contact.SimulationUnstableError`), the
     file is closed unfinished with its message as ``stop_reason`` and the error raised."""
