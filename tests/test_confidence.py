@@ -9,6 +9,7 @@ import pytest
 from scipy.signal import fftconvolve
 
 from acquisition.confidence import ConfidenceInputError, ConfidenceMapper, confidence_map
+from tests.numba_cache_states import results_in_three_cache_states
 
 SHAPE = (145, 100)  # the paper's frame size
 
@@ -187,3 +188,15 @@ def test_exponential_is_numpys_within_an_ulp_and_zero_where_the_floor_absorbs_it
     assert np.all(values[~kept] == 0.0)
     # where it is 0, NumPy's exponential vanishes in the floor all the same
     assert np.array_equal(values + CONDUCTANCE_FLOOR, np.where(kept, values, expected) + CONDUCTANCE_FLOOR)
+
+
+@pytest.mark.slow
+def test_a_map_is_the_same_whether_numba_compiled_the_kernels_or_loaded_them(tmp_path):
+    # the third process compiles the map's fastmath callers and the factorisation against cached callees
+    np.save(tmp_path / "image.npy", frame(4, air_columns=20, shadow=True))
+    code = ("import sys, numpy as np\n"
+            "from acquisition.confidence import ConfidenceMapper\n"
+            "np.save(sys.argv[2], ConfidenceMapper()(np.load(sys.argv[1])))")
+    maps = results_in_three_cache_states(tmp_path, code, tmp_path / "image.npy", (
+        "confidence._edge_exponents-*", "confidence._degrees-*", "grid_cholesky._factor-*"))
+    assert all(np.array_equal(m, maps[0]) for m in maps[1:])

@@ -4,11 +4,6 @@ spanning five decades like the confidence maps' graphs."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import numba
 import numpy as np
 import pytest
@@ -17,6 +12,7 @@ import scipy.sparse.linalg as sla
 
 from acquisition.grid_cholesky import (_READ_PAST, DIRECTIONS, TALL_BLOCK_MIN_UPDATE, GridCholesky,
                                       NotPositiveDefiniteError, _block_product, _factor_columns, _write_update)
+from tests.numba_cache_states import results_in_three_cache_states
 
 
 def sparse_matrix(diagonal: np.ndarray, conductances: np.ndarray) -> sp.csc_matrix:
@@ -67,18 +63,7 @@ def test_a_solution_is_the_same_whether_numba_compiled_the_kernels_or_loaded_the
             "from acquisition.grid_cholesky import GridCholesky\n"
             "z = np.load(sys.argv[1])\n"
             "np.save(sys.argv[2], GridCholesky(z['d'].shape).solve(z['d'], z['c'], z['r']))")
-    cache = tmp_path / "numba"
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
-    root = Path(__file__).resolve().parents[1]
-    solutions = []
-    for run in range(3):
-        if run == 2:
-            for entry in cache.rglob("grid_cholesky._factor-*"):
-                entry.unlink()
-        out = tmp_path / f"x{run}.npy"
-        subprocess.run([sys.executable, "-c", code, str(tmp_path / "system.npz"), str(out)], env=env, cwd=root,
-                       check=True)
-        solutions.append(np.load(out))
+    solutions = results_in_three_cache_states(tmp_path, code, tmp_path / "system.npz", ("grid_cholesky._factor-*",))
     assert all(np.array_equal(x, solutions[0]) for x in solutions[1:])
 
 
