@@ -49,13 +49,12 @@ class ImageSource:
         ``contact_indentation_m`` (columns,) is the contact model's indentation per line (>= 0); where
         it is 0 the line's gap to the skin (which decides gel coupling) comes from the geometry.
         """
-        pressed = contact_indentation_m > 0.0
-        if pressed.all():   # no line needs its gap (0.07 ms per frame; most frames of a scan)
+        if contact_indentation_m.min() > 0.0:   # no line needs its gap (0.07 ms per frame; most frames of a scan)
             indentation = np.asarray(contact_indentation_m, np.float64)
         else:
             gap = self.simulator.indentation(base_T_phantom, base_T_probe,
                                              max_gap_m=2.0 * self.simulator.params.gel_gap_m)
-            indentation = np.where(pressed, contact_indentation_m, np.minimum(gap, 0.0))
+            indentation = np.where(contact_indentation_m > 0.0, contact_indentation_m, np.minimum(gap, 0.0))
         sim = self.simulator.frame(base_T_phantom, base_T_probe, rng, indentation_m=indentation)
         if dropout == "frozen" and self._last is not None:
             image = self._last
@@ -63,7 +62,8 @@ class ImageSource:
             image = np.zeros_like(sim.image)
         else:
             image = sim.image
-        frozen = self._last is not None and np.array_equal(image, self._last)
+        # memoryviews compare shape and values as np.array_equal does (1 us instead of 7 us)
+        frozen = self._last is not None and memoryview(image) == memoryview(self._last)
         black = int(image.max()) <= self.black_level
         if frozen and self._last_confidence is not None:
             confidence = self._last_confidence

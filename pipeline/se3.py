@@ -25,7 +25,16 @@ def make(rotation: np.ndarray | None = None, translation: np.ndarray | None = No
 
 
 def inv(a_T_b: np.ndarray) -> np.ndarray:
-    """b_T_a of a rigid a_T_b, shape (..., 4, 4)."""
+    """b_T_a of a rigid a_T_b, shape (..., 4, 4).
+
+    A single float64 matrix in scalar arithmetic (2.4 us instead of 7.8 us by the einsum, called per frame):
+    the same bits, each -R^T t summed from +0.0 in einsum's order (the sign of a zero as einsum's)."""
+    if a_T_b.shape == (4, 4) and a_T_b.dtype == np.float64:
+        (r00, r01, r02, t0), (r10, r11, r12, t1), (r20, r21, r22, t2), _ = a_T_b.tolist()
+        return np.array([[r00, r10, r20, -(0.0 + r00 * t0 + r10 * t1 + r20 * t2)],
+                         [r01, r11, r21, -(0.0 + r01 * t0 + r11 * t1 + r21 * t2)],
+                         [r02, r12, r22, -(0.0 + r02 * t0 + r12 * t1 + r22 * t2)],
+                         [0.0, 0.0, 0.0, 1.0]])
     R = a_T_b[..., :3, :3]
     t = a_T_b[..., :3, 3]
     out = np.zeros_like(a_T_b)

@@ -21,6 +21,16 @@ def test_inverse_and_apply():
     assert np.allclose(se3.apply(se3.inv(a_T_b), se3.apply(a_T_b, p)), p, atol=1e-12)
 
 
+def test_inverse_of_one_matrix_is_the_stacked_inverse_bit_for_bit():
+    rng = np.random.default_rng(2)
+    poses = np.stack([random_pose(rng) for _ in range(2000)])
+    poses[:200, :3, 3] = 0.0                        # zero translations: the sign of each zero as einsum's
+    poses[200:400, :3, :3] = np.eye(3)
+    poses[400:600, :3, :3] = np.diag([-1.0, -1.0, 1.0])   # half a turn about z
+    stacked = se3.inv(poses)                         # the einsum path (ndim 3)
+    assert all(se3.inv(T).tobytes() == S.tobytes() for T, S in zip(poses, stacked))
+
+
 def test_log_exp_round_trip_and_small_angles():
     rng = np.random.default_rng(2)
     for _ in range(20):
