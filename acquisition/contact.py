@@ -6,7 +6,8 @@ penetration ``delta_i`` is its depth below the surface, from the nearest surface
 normal (open3d ``RaycastingScene.compute_closest_points``, Embree). The nearest points are re-queried when
 a face point has moved more than ``requery_distance_m`` along the surface since the last query; in
 between, the penetration is measured against the tangent plane at the cached nearest point, and counts
-only for a point lying along that point's normal (not off to the side of an edge or corner) (exact on flat
+only for a point lying along that point's normal (within 45 deg, plus the drift since the query; not off
+to the side of an edge or corner) (exact on flat
 facets and for motion along the normal; after a slide d on a surface of curvature radius r the error is
 ~ d^2 / (2 r) on a smooth surface and ~ d e / r on facets of size e: 0.04-0.1 mm at the default 2 mm on a
 50-80 mm radius).
@@ -216,9 +217,11 @@ def contact_wrench(buffers, R_probe, p_probe, w_base, v_base, R_phantom, p_phant
         d = -(ox * nx + oy * ny + oz * nz)
         # Below the tangent plane only counts as inside when the point lies (nearly) along the normal of its
         # nearest surface point: a point outside whose nearest point is on an edge or a corner can lie below
-        # that triangle's plane far off to the side. Between queries the offset grows by at most ``requery``.
+        # that triangle's plane far off to the side. Allowed: an offset within 45 deg of the normal (a point
+        # inside whose nearest point is on an edge is off it by the small angle between the facets), plus
+        # twice what it can have grown by since the query (``requery``).
         lateral = ox * ox + oy * oy + oz * oz - d * d
-        if d <= 0.0 or lateral > 4.0 * requery * requery:
+        if d <= 0.0 or lateral > 4.0 * requery * requery + d * d:
             depth[i] = 0.0
             continue
         depth[i] = d

@@ -92,9 +92,10 @@ def test_damping_and_friction():
     assert sliding[2] == pytest.approx(static)
 
 
-def test_curved_surface_follows_the_exact_distance_within_tolerance():
+@pytest.mark.parametrize("requery_m", [2e-3, 0.0])   # 0: a query at every evaluation
+def test_curved_surface_follows_the_exact_distance_within_tolerance(requery_m):
     sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.08)
-    contact = TissueContact(sphere.vertices, sphere.faces, PROBE, ContactParams(requery_distance_m=2e-3))
+    contact = TissueContact(sphere.vertices, sphere.faces, PROBE, ContactParams(requery_distance_m=requery_m))
     exact = trimesh.proximity.ProximityQuery(sphere)
     for x in np.linspace(0.0, 0.02, 41):  # slide under the sphere's bottom, 0.5 mm per step
         T = se3.make(None, [x, 0.0, -0.08 + 0.004])
@@ -102,7 +103,8 @@ def test_curved_surface_follows_the_exact_distance_within_tolerance():
         points = se3.apply(T, contact.face_points_m)
         depth = np.maximum(exact.signed_distance(points), 0.0)  # trimesh: positive inside
         assert np.abs(state.penetration_m.ravel() - depth).max() < 1e-4  # 0.1 mm on 2.5 mm facets
-    assert 3 < contact.queries < 20  # the nearest points were re-queried only when needed
+    if requery_m > 0:
+        assert 3 < contact.queries < 20  # the nearest points were re-queried only when needed
 
 
 def test_away_from_the_skin_the_wrench_is_zero_without_queries():
