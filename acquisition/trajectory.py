@@ -352,13 +352,21 @@ def scan_timing(waypoints: np.ndarray, s_m: np.ndarray, params: TrajectoryParams
 
 def _blend_segments(t: np.ndarray, phases: np.ndarray, poses: np.ndarray, segments: dict, starts: dict,
                     durations: dict) -> None:
-    """Fill ``poses`` where ``phases`` is a point-to-point phase: minimum-jerk blend between its two poses."""
+    """Fill ``poses`` where ``phases`` is a point-to-point phase: minimum-jerk blend between its two poses
+    (all phases in one :func:`pipeline.se3.interpolate_pairs`: scipy's overhead, ~0.7 ms a call, once)."""
+    ticks, pair, u, from_T, to_T = [], [], [], [], []
     for phase, (a_T, b_T) in segments.items():
-        sel = phases == phase
-        if sel.any():
+        sel = np.flatnonzero(phases == phase)
+        if len(sel):
             duration = durations[phase]
-            u = (t[sel] - starts[phase]) / duration if duration > 0 else np.ones(int(sel.sum()))
-            poses[sel] = se3.interpolate(np.stack([a_T, b_T]), np.array([0.0, 1.0]), minimum_jerk(u))
+            ticks.append(sel)
+            pair.append(np.full(len(sel), len(from_T)))
+            u.append((t[sel] - starts[phase]) / duration if duration > 0 else np.ones(len(sel)))
+            from_T.append(a_T)
+            to_T.append(b_T)
+    if ticks:
+        poses[np.concatenate(ticks)] = se3.interpolate_pairs(np.stack(from_T), np.stack(to_T), np.concatenate(pair),
+                                                             minimum_jerk(np.concatenate(u)))
 
 
 class ReferencePacer:

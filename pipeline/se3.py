@@ -140,6 +140,22 @@ def interpolate(poses: np.ndarray, s: np.ndarray, s_query: np.ndarray) -> np.nda
     return out
 
 
+def interpolate_pairs(a_T_from: np.ndarray, a_T_to: np.ndarray, pair: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Poses at fractions ``u`` (M,) of the way from ``a_T_from[pair]`` to ``a_T_to[pair]`` (P, 4, 4) each,
+    ``pair`` (M,) int; ``u`` is clamped to [0, 1]. Shape (M, 4, 4).
+
+    Each pose has the bits of ``interpolate(np.stack([a_T_from[p], a_T_to[p]]), [0, 1], u)`` (np.interp's
+    and scipy Slerp's arithmetic, written out) in one scipy call for all pairs instead of one per pair."""
+    u = np.clip(np.asarray(u, float), 0.0, 1.0)[:, None]
+    start, end = a_T_from[pair, :3, 3], a_T_to[pair, :3, 3]
+    out = np.tile(np.eye(4), (len(u), 1, 1))
+    out[:, :3, 3] = np.where(u == 1.0, end, np.where(u == 0.0, start, (end - start) * u + start))
+    rotations = Rotation.from_matrix(a_T_from[:, :3, :3])
+    rotvecs = (rotations.inv() * Rotation.from_matrix(a_T_to[:, :3, :3])).as_rotvec()
+    out[:, :3, :3] = (rotations[pair] * Rotation.from_rotvec(rotvecs[pair] * u)).as_matrix()
+    return out
+
+
 def random_perturbation(rng: np.random.Generator, translation_m: float, rotation_rad: float) -> np.ndarray:
     """A rigid transform with a translation of norm ``translation_m`` and rotation angle ``rotation_rad``,
     both in uniformly random directions drawn from ``rng``."""

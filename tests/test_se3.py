@@ -72,6 +72,19 @@ def test_interpolate_is_linear_in_position_and_slerp_in_rotation():
     assert np.allclose(mid[1], A) and np.allclose(mid[2], B)
 
 
+def test_interpolate_pairs_is_interpolate_of_each_pair_bit_for_bit():
+    rng = np.random.default_rng(6)
+    a = np.stack([random_pose(rng) for _ in range(6)])
+    b = np.stack([T @ se3.random_perturbation(rng, rng.uniform(0, 0.3), rng.uniform(0, 3.0)) for T in a])
+    a[1, :3, 3], b[2] = -0.0, a[2]                   # signed zeros; a pair of equal poses
+    u = np.concatenate([[0.0, 1.0, -0.5, 1.5, 1e-300], rng.uniform(0, 1, 300)])
+    pair = rng.integers(0, 6, len(u))
+    pair[:5] = 1
+    poses = se3.interpolate_pairs(a, b, pair, u)
+    for pose, p, x in zip(poses, pair, u):
+        assert pose.tobytes() == se3.interpolate(np.stack([a[p], b[p]]), np.array([0.0, 1.0]), x)[0].tobytes()
+
+
 def test_random_perturbation_has_the_requested_magnitudes():
     T = se3.random_perturbation(np.random.default_rng(3), 0.005, np.deg2rad(4))
     t, r = se3.distance(np.eye(4), T)
