@@ -97,3 +97,21 @@ def test_configuration_out_of_limits_is_refused(model):
     q[3] = np.radians(130)
     with pytest.raises(ValueError, match="A4"):
         model.check_configuration(q)
+
+
+def test_skipping_the_zero_passive_forces_changes_no_bit():
+    """The scene skips mj_passive when it has nothing to add (no springs, dampers, gravity compensation):
+    the same states, bit for bit, as with it; a gravity-compensated robot keeps it."""
+    skip = mujoco.mjtDisableBit.mjDSBL_SPRING | mujoco.mjtDisableBit.mjDSBL_DAMPER
+    assert Scene(robot_gravity_compensation=True).model.opt.disableflags & skip == 0
+    states = []
+    for keep_passive in (False, True):
+        scene = Scene(SceneParams())
+        assert scene.model.opt.disableflags & skip == skip
+        if keep_passive:
+            scene.model.opt.disableflags &= ~skip
+        scene.data.ctrl[:] = np.linspace(-20.0, 20.0, 7)
+        for _ in range(300):
+            mujoco.mj_step(scene.model, scene.data)
+        states.append(np.concatenate([scene.data.qpos, scene.data.qvel, scene.data.qacc, scene.data.xpos.ravel()]))
+    np.testing.assert_array_equal(states[0].view(np.int64), states[1].view(np.int64))
