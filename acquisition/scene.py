@@ -86,6 +86,9 @@ class Scene:
                  robot_gravity_compensation: bool = False):
         self.params = params
         spec = mujoco.MjSpec.from_file(str(URDF_PATH))
+        # keep the geoms without collisions (MuJoCo's URDF import discards them): the floor, bed and tissue
+        # added below are what the model shows in MuJoCo's viewer; they do not change the dynamics
+        spec.compiler.discardvisual = False
         spec.option.timestep = params.physics_dt_s
         spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
         armature = rotor_inertias()

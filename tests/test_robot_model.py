@@ -5,7 +5,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from acquisition.robot_model import HOME_Q, LINK_NAMES, RobotModel
+from acquisition.robot_model import HOME_Q, LINK_NAMES, URDF_PATH, RobotModel
 from acquisition.scene import Scene, SceneParams
 
 
@@ -114,4 +114,25 @@ def test_skipping_the_zero_passive_forces_changes_no_bit():
         for _ in range(300):
             mujoco.mj_step(scene.model, scene.data)
         states.append(np.concatenate([scene.data.qpos, scene.data.qvel, scene.data.qacc, scene.data.xpos.ravel()]))
+    np.testing.assert_array_equal(states[0].view(np.int64), states[1].view(np.int64))
+
+
+def test_the_scene_holds_the_bed_and_the_tissue_without_touching_the_robot():
+    """The floor, bed slabs and tissue surface are in MuJoCo's model (its URDF import would discard them:
+    they have no collisions), and the robot moves with the tissue surface as without it, bit for bit."""
+    import trimesh
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    scene = Scene(SceneParams(), sphere.vertices, sphere.faces, np.eye(4))
+    names = {scene.model.geom(i).name for i in range(scene.model.ngeom)}
+    assert {"floor", "bed_0", "bed_1", "bed_2", "bed_3"} <= names and scene.model.nmesh == 1
+    plain = Scene(SceneParams())
+    spec = mujoco.MjSpec.from_file(str(URDF_PATH))
+    robot_only = spec.compile()   # the URDF alone, as MuJoCo imports it
+    assert plain.model.ngeom == robot_only.ngeom + 5
+    states = []
+    for s in (scene, plain):
+        s.data.ctrl[:] = np.linspace(-20.0, 20.0, 7)
+        for _ in range(300):
+            mujoco.mj_step(s.model, s.data)
+        states.append(np.concatenate([s.data.qpos, s.data.qvel, s.data.qacc]))
     np.testing.assert_array_equal(states[0].view(np.int64), states[1].view(np.int64))
