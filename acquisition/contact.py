@@ -359,7 +359,8 @@ class ContactStepper:
     the wrench there), in one compiled loop; MuJoCo's addresses and the data's arrays looked up once.
 
     MuJoCo's C functions are called through their addresses in the library the ``mujoco`` package loaded:
-    the same steps as the Python calls, bit for bit, without the Python overhead around a 3 us ``mj_step``.
+    the same steps as the Python calls, bit for bit, without the Python overhead around a ~4 us ``mj_step``
+    (3.9 us on AMD Zen 3).
 
     A MuJoCo *error* (``mju_error``, e.g. its arena overflowing) inside the loop is no Python exception:
     the Python bindings catch one only around their own calls, so here MuJoCo's default handler prints it
