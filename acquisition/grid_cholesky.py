@@ -25,9 +25,10 @@ Cost on the confidence maps' 143 x 100 grid (1695 fronts, 32 Mflop per factorisa
 row; thread CPU): on one AVX-512 core ~1.9 ms to factor, 0.37 ms backward; on one AMD Zen 3 core
 (AVX2, 2.45 GHz) ~2.2 ms and 0.47 ms. Of the factorisation, roughly a quarter each: the extend-adds
 (~96 000 pieces of 8 values on average), the update matrices, the own columns (half of it the panels'
-scalar diagonal blocks and row loops), and zeroing and assembly with the rest. Measured and not kept: numba loop kernels for the update matrices (4x slower than dgemm),
-merging small fronts into their parents (more flops for fewer fronts), dissections chosen by a
-flop/front-count cost model (up to 8 % fewer flops, no faster).
+scalar diagonal blocks and row loops), and zeroing and assembly with the rest. Measured and not kept:
+numba loop kernels for the update matrices (4x slower than dgemm), merging small fronts into their
+parents (more flops for fewer fronts), dissections chosen by a flop/front-count cost model (up to 8 %
+fewer flops, no faster), extend-adds as blocks of columns (13 179 blocks instead of 96 337 pieces: 1.01x).
 """
 
 from __future__ import annotations
@@ -312,16 +313,15 @@ def _write_update(work, below, ld, update, u, s):
     """The update matrix -B B^T (u x u, column-major, lower triangle and diagonal blocks written) at
     ``update``, of the u x s block B at ``below`` (leading dimension ``ld``), in blocks of BLOCK_ROWS x
     BLOCK_COLUMNS (TALL_BLOCK_ROWS x TALL_BLOCK_COLUMNS for u >= TALL_BLOCK_MIN_UPDATE)."""
-    if u >= TALL_BLOCK_MIN_UPDATE:
-        for j in range(0, u, TALL_BLOCK_COLUMNS):
-            for r in range(j, u, TALL_BLOCK_ROWS):
-                _tall_block(work, below + r, below + j, ld, s, update + j * u + r, u, min(TALL_BLOCK_ROWS, u - r),
-                            min(TALL_BLOCK_COLUMNS, u - j))
-    else:
-        for j in range(0, u, BLOCK_COLUMNS):
-            for r in range(j, u, BLOCK_ROWS):
-                _block(work, below + r, below + j, ld, s, update + j * u + r, u, min(BLOCK_ROWS, u - r),
-                       min(BLOCK_COLUMNS, u - j))
+    tall = u >= TALL_BLOCK_MIN_UPDATE
+    rows, columns = (TALL_BLOCK_ROWS, TALL_BLOCK_COLUMNS) if tall else (BLOCK_ROWS, BLOCK_COLUMNS)
+    for j in range(0, u, columns):
+        for r in range(j, u, rows):
+            if tall:
+                _tall_block(work, below + r, below + j, ld, s, update + j * u + r, u, min(rows, u - r),
+                            min(columns, u - j))
+            else:
+                _block(work, below + r, below + j, ld, s, update + j * u + r, u, min(rows, u - r), min(columns, u - j))
 
 
 @numba.njit(**_NJIT)
