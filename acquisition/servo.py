@@ -91,8 +91,7 @@ def adjustment(dz_m: float, dtheta_rad: float, pivot_x_m: float) -> np.ndarray:
     H_t = se3.make(translation=(pivot_x_m, 0.0, 0.0))
     c, s = np.cos(dtheta_rad), np.sin(dtheta_rad)
     H_dtheta = se3.make(rotation=np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]))
-    H_t_inv = se3.make(translation=(-pivot_x_m, -0.0, -0.0))   # se3.inv(H_t) bit for bit: -(R^T t) of R = I
-    return H_dz @ H_t @ H_dtheta @ H_t_inv
+    return H_dz @ H_t @ H_dtheta @ se3.inv(H_t)
 
 
 def planar_parameters(ref_T_adj: np.ndarray) -> tuple[float, float, float]:
