@@ -334,8 +334,10 @@ def _factor_columns(work, start, s, f):
     is not positive (or NaN)."""
     for j in range(0, s, PANEL_COLUMNS):
         end = min(j + PANEL_COLUMNS, s)
-        for r in range(j, f, PANEL_ROWS):
-            _subtract_block(work, start + r, start + j, f, j, start + j * f + r, f, min(PANEL_ROWS, f - r), end - j)
+        if j > 0:   # (the first panel has no finished columns to subtract)
+            for r in range(j, f, PANEL_ROWS):
+                _subtract_block(work, start + r, start + j, f, j, start + j * f + r, f, min(PANEL_ROWS, f - r),
+                                end - j)
         if not _factor_panel(work[start:start + s * f], j, end, f):
             return False
     return True
