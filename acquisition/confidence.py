@@ -103,8 +103,8 @@ class ConfidenceMapper:
         out = np.empty((height, width))
         out[0] = 1.0
         out[-1] = 0.0
-        out[1:-1] = np.clip(self._cholesky.solve(self._degree[1:-1], self._conductances[:, 1:-1], self._source),
-                            0.0, 1.0)
+        np.clip(self._cholesky.solve(self._degree[1:-1], self._conductances[:, 1:-1], self._source), 0.0, 1.0,
+                out=out[1:-1])
         return out
 
 

@@ -167,10 +167,11 @@ class GridCholesky:
 
         Returns the (h, w) solution. Raises NotPositiveDefiniteError if a pivot is not positive.
         """
-        n = self.shape[0] * self.shape[1]
-        self._values[:n] = np.ravel(diagonal)
-        np.negative(np.ravel(conductances), out=self._values[n:5 * n])
-        self._values[5 * n:] = np.ravel(rhs)
+        h, w = self.shape
+        n = h * w
+        self._values[:n].reshape(h, w)[...] = diagonal
+        np.negative(conductances, out=self._values[n:5 * n].reshape(4, h, w))   # one pass, also for strided views
+        self._values[5 * n:].reshape(h, w)[...] = rhs
         failed = _factor(self._work, self._values, self._entry_start, self._entry_dst, self._entry_src,
                          *self._pieces, self._sizes, self._own_sizes, self._factor_start, self._update_base)
         if failed >= 0:
