@@ -13,6 +13,7 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.store.volume import Volume
 from reconstruction import metaimage
+from reconstruction.nrrd_file import write_nrrd
 
 DTYPES = {"float32": np.float32, "uint8": np.uint8}
 
@@ -41,16 +42,11 @@ def export_volume(path: str | Path, volume: Volume, dtype: str = "float32") -> P
                   "ElementNumberOfChannels": "1"}
         return metaimage.write_metaimage(path.with_suffix(".mha") if suffix == ".mhd" else path, data, header)
     if suffix == ".nrrd":
-        import nrrd
         header = {"type": str(data.dtype), "dimension": 3, "space": "left-posterior-superior",
                   "sizes": list(reversed(data.shape)), "kinds": ["domain"] * 3,
                   "space directions": (direction * spacing_mm[None, :]).T.tolist(),
                   "space origin": origin_mm.tolist(), "encoding": "gzip"}
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".partial.nrrd")
-        nrrd.write(str(tmp), data, header, index_order="C")
-        tmp.replace(path)
-        return path
+        return write_nrrd(path, data, header)
     raise InputError(f"{path}: unknown volume format {suffix!r}; use .mha or .nrrd")
 
 

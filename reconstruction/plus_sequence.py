@@ -18,6 +18,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from reconstruction import frame_names, metaimage
+from reconstruction.nrrd_file import write_nrrd
 
 _FRAME_FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
 NRRD_ORIENTATION = "ultrasound image orientation"  # PLUS's key in .nrrd; .mha uses UltrasoundImageOrientation
@@ -197,7 +198,6 @@ def write_sequence(path: str | Path, seq: PlusSequence, compress: bool = True,
     fields = frame_header(seq, image_frame)
     sx, sy = (float(v) for v in seq.image_spacing)
     if path.suffix.lower() == ".nrrd":
-        import nrrd
         # PLUS's and Slicer's sequence layout: 3 spatial axes (the third of size 1) and a 'list' axis of frames
         n, h, w = images.shape
         header = {"type": str(images.dtype), "dimension": 4, "space": "left-posterior-superior",
@@ -205,11 +205,7 @@ def write_sequence(path: str | Path, seq: PlusSequence, compress: bool = True,
                   "space directions": [[sx, 0.0, 0.0], [0.0, sy, 0.0], [0.0, 0.0, 1.0], [np.nan] * 3],
                   "space origin": [0.0, 0.0, 0.0], "encoding": "gzip" if compress else "raw",
                   NRRD_ORIENTATION: "MF", "ultrasound image type": "BRIGHTNESS", **fields}
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".partial.nrrd")
-        nrrd.write(str(tmp), images[:, None], header, index_order="C")
-        tmp.replace(path)
-        return path
+        return write_nrrd(path, images[:, None], header)
     header = {"AnatomicalOrientation": "RAI", "CenterOfRotation": "0 0 0", "Kinds": "domain domain list",
               "ElementSpacing": f"{sx!r} {sy!r} 1", "Offset": "0 0 0", "TransformMatrix": "1 0 0 0 1 0 0 0 1",
               "UltrasoundImageOrientation": "MFA", **fields}
