@@ -191,7 +191,9 @@ def plan_path(vertices_m: np.ndarray, faces: np.ndarray, params: PlanParams,
                 if params.continuous_roll and poses and pose[0, :3, 0] @ poses[-1][-1, :3, 0] < 0:
                     pose[:, :3, :2] *= -1      # x = -(z × t): the probe does not turn half a turn between passes
                 poses.append(pose)
-                s.append(s_end + s_even[sub] - s_even[sub[0]])
+                # (s_end + s_k) - s_k can round below s_end; clamping keeps s non-decreasing and the bits
+                # of every value that did not round below it
+                s.append(np.maximum(s_end + s_even[sub] - s_even[sub[0]], s_end))
                 s_end = s[-1][-1]
                 segment.append(np.full(len(sub), len(segment), dtype=np.int64))
                 triangle.append(even.triangle[sub])

@@ -298,3 +298,19 @@ def test_mean_skin_normal_smooths_the_orientation_on_the_breast_mri():
     assert _normal_roughness_deg(footprint) < 0.25 * _normal_roughness_deg(single)
     for pose in footprint.phantom_T_probe[:5]:
         assert np.allclose(pose[:3, :3].T @ pose[:3, :3], np.eye(3), atol=1e-12)
+
+
+def test_arc_length_never_decreases_where_a_pass_splits(tmp_path):
+    """A pass split by the tilt limit starts its next piece at the previous piece's end s: on this sphere
+    (s_end + s_k) - s_k rounded 2.8e-17 below s_end, and write_plan refused the plan ('arc length s ...
+    must not decrease'), as `rbus plan --surface breast_mri.nii.gz` did on the synthetic breast MRI."""
+    from pipeline.stages.plan import make_plan
+    from pipeline.store.plan import read_plan, write_plan
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
+    for path, spacing in (("raster", 0.003), ("raster", 0.0025), ("spiral", 0.0017)):
+        params = PlanParams(path=path, max_tilt_deg=50.0, waypoint_spacing_m=spacing, drop_misses=True)
+        planned = plan_path(sphere.vertices, sphere.faces, params)
+        assert planned.tilt_dropped > 0 and len(np.unique(planned.segment)) > 1
+        assert np.all(np.diff(planned.s) >= 0), (path, spacing)
+        plan = make_plan(sphere.vertices, sphere.faces, params, np.eye(4))
+        np.testing.assert_array_equal(read_plan(write_plan(tmp_path / f"{path}{spacing}.h5", plan)).s, planned.s)
