@@ -4,7 +4,8 @@ A command module defines ``HELP`` (a one-line string literal), ``add_arguments(p
 ``run(args) -> int | None``; its name is the module name with ``_`` as ``-`` (``import_plus.py`` is
 ``rbus import-plus``). Only the chosen command's module is imported: the command list is read from the
 modules' source, so ``rbus --help`` is quick and a command module that fails to import breaks only itself.
-Errors a user can fix (bad config, bad file, bad transform) print one line and exit with status 2.
+Errors a user can fix (bad config, bad file, bad transform, an output path the file system refuses) print one
+line and exit with status 2.
 """
 
 from __future__ import annotations
@@ -105,9 +106,30 @@ def main(argv: list[str] | None = None) -> int:
     except USER_ERRORS as exc:
         print(f"rbus {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except PATH_ERRORS as exc:
+        print(f"rbus {args.command}: error: {path_error_message(exc)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"rbus {args.command}: interrupted; results written so far are kept", file=sys.stderr)
         return 130
+
+
+# A path the user gave that the file system refuses (raised from deep inside pathlib / h5py / the writers):
+# the exception type names what is in the way, the message what to do about it.
+PATH_ERRORS: tuple[type[OSError], ...] = (FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError)
+_PATH_FIXES = {
+    FileExistsError: "a file is in the way of a folder this command creates; pass another --out or move the file",
+    NotADirectoryError: "a part of the path is a file, not a folder; pass another --out or move the file",
+    IsADirectoryError: "a folder is where a file is expected; pass a file name or remove the folder",
+    PermissionError: "no permission to use it; choose a path you can write to or change its permissions",
+}
+
+
+def path_error_message(exc: OSError) -> str:
+    """One line naming the refused path, what is wrong with it and the fix."""
+    paths = " -> ".join(str(p) for p in (exc.filename, exc.filename2) if p is not None) or "a path"
+    fix = next(text for kind, text in _PATH_FIXES.items() if isinstance(exc, kind))
+    return f"{paths}: {exc.strerror or exc}; {fix}"
 
 
 if __name__ == "__main__":

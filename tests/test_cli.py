@@ -76,3 +76,21 @@ def test_a_broken_command_module_breaks_only_itself(tmp_path, monkeypatch, capsy
     with pytest.raises(SystemExit):
         main(["--help"])
     assert "fails to import" in capsys.readouterr().out
+
+
+def test_an_out_path_the_file_system_refuses_is_a_clear_error(tmp_path, capsys):
+    """A file where --out wants a folder (or a folder where it wants a file) is one line naming the path
+    and the fix, exit status 2; it was a FileExistsError / IsADirectoryError traceback from pathlib."""
+    in_the_way = tmp_path / "in_the_way"
+    in_the_way.write_text("")
+    assert main(["run", "--config", str(cli.Path(__file__).parents[1] / "data/configs/golden.toml"),
+                 "--out", str(in_the_way)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rbus run: error: ") and str(in_the_way) in err and "pass another --out" in err
+    assert "\n" not in err and "Traceback" not in err
+    folder = tmp_path / "folder.mha"
+    folder.mkdir()
+    error = cli.path_error_message(IsADirectoryError(21, "Is a directory", str(folder)))
+    assert str(folder) in error and "remove the folder" in error
+    error = cli.path_error_message(PermissionError(13, "Permission denied", "/x/y"))
+    assert error.startswith("/x/y: Permission denied;") and "change its permissions" in error
