@@ -2,7 +2,9 @@
 
 ``load_surface(path)`` returns the skin as ``(vertices_m, faces)`` in metres, watertight and outward
 oriented. Meshes are read in millimetres (what CAD and MRI tools write; ``units="m"`` otherwise) and
-repaired where that is unambiguous (:mod:`acquisition.mesh_repair`; the repairs are reported on stderr);
+repaired where that is unambiguous (:mod:`acquisition.mesh_repair`; the repairs are reported on stderr),
+and refused when the file is cut off (a binary STL shorter than its triangle count, an ASCII STL without
+``endsolid``, a PLY with fewer elements than its header) or is not a mesh;
 MRI volumes are segmented from their intensities (:mod:`acquisition.skin_surface`) in their world frame:
 the NIfTI affine, or the NRRD space directions and origin (LPS spaces turned to RAS like NIfTI).
 """
@@ -82,7 +84,13 @@ def load_surface(path: str | Path, units: str = "mm",
 
 
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Raw vertices and triangles of a mesh file (no processing); several bodies are concatenated."""
+    """Raw vertices and triangles of a mesh file (no processing); several bodies are concatenated.
+
+    A truncated STL or PLY, or another file renamed to .stl, is refused with what is wrong: trimesh reads
+    a cut-off or foreign STL as an empty mesh and a cut-off ASCII PLY as the part before the cut."""
+    suffix = suffix_of(path)
+    if suffix == ".stl":
+        _check_stl(path)
     try:
         loaded = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types on malformed files
@@ -91,7 +99,61 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise MeshError(f"{path}: the mesh is empty (no triangles); export the skin surface as a "
                         f"triangle mesh (STL, OBJ or PLY)")
+    if suffix == ".ply":
+        _check_ply_counts(path, len(loaded.vertices), len(loaded.faces))
     return np.asarray(loaded.vertices, float), np.asarray(loaded.faces, np.int64)
+
+
+STL_HEADER_BYTES, STL_TRIANGLE_BYTES = 84, 50   # binary STL: 80-byte header, uint32 count, 50 bytes a triangle
+
+
+def _check_stl(path: Path) -> None:
+    """Refuse a binary STL shorter than its triangle count says, an ASCII STL without its closing
+    ``endsolid``, and a file that is neither."""
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(STL_HEADER_BYTES)
+        f.seek(max(0, size - 1024))
+        tail = f.read()
+    if len(head) == STL_HEADER_BYTES:
+        count = int(np.frombuffer(head[80:84], "<u4")[0])
+        needed = STL_HEADER_BYTES + STL_TRIANGLE_BYTES * count
+        if size == needed:
+            return  # binary, whatever its header text says ('solid ...' included)
+    else:
+        count, needed = None, None
+    if head.lstrip().lower().startswith(b"solid"):
+        if b"endsolid" not in tail.lower():
+            raise MeshError(f"{path}: an ASCII STL that ends before its closing 'endsolid' line: the file is "
+                            f"truncated; copy or export it again")
+        return
+    if size == 0:
+        raise MeshError(f"{path}: the file is empty (0 bytes); copy or export the skin surface again")
+    if count is not None and size < needed:
+        raise MeshError(f"{path}: not a complete binary STL: its header counts {count} triangles, which need "
+                        f"{needed} bytes, and the file has {size}; it is truncated or not an STL at all "
+                        f"(an ASCII STL starts with 'solid'): copy or export it again as STL, OBJ or PLY")
+    if count is not None:
+        return  # binary with bytes after its triangles: trimesh reads the triangles
+    raise MeshError(f"{path}: not an STL file ({size} bytes: too short for a binary STL and not ASCII, "
+                    f"which starts with 'solid'); export the skin surface as STL, OBJ or PLY")
+
+
+def _check_ply_counts(path: Path, n_vertices: int, n_faces: int) -> None:
+    """Refuse a PLY that holds fewer vertices or faces than its header declares (a cut-off ASCII PLY)."""
+    declared = {}
+    with path.open("rb") as f:
+        for raw in f:
+            words = raw.split()
+            if words[:1] == [b"end_header"]:
+                break
+            if len(words) == 3 and words[0] == b"element" and words[1] in (b"vertex", b"face"):
+                declared[words[1].decode()] = int(words[2])
+    short = [f"{got} of {declared[name]} {name}s" for name, got in (("vertex", n_vertices), ("face", n_faces))
+             if name in declared and got < declared[name]]
+    if short:
+        raise MeshError(f"{path}: holds only {' and '.join(short)} its header declares: the file is truncated; "
+                        f"copy or export it again")
 
 
 def read_volume(path: Path) -> tuple[np.ndarray, np.ndarray]:

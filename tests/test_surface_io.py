@@ -154,3 +154,39 @@ def test_a_2d_volume_is_refused(tmp_path):
     nrrd.write(str(path), np.zeros((10, 10), np.int16), {"spacings": [1.0, 1.0]})
     with pytest.raises(MeshError, match="3 spatial axes"):
         load_surface(path)
+
+
+def test_truncated_and_foreign_mesh_files_are_refused_as_such(tmp_path):
+    """trimesh reads a cut-off or foreign .stl as an empty mesh (reported as 'the mesh is empty') and a
+    cut-off ASCII PLY as the part before the cut (planned on as if whole, or refused for some later
+    symptom): each is refused as truncated / not an STL, and the whole files still read."""
+    data = PHANTOM_STL.read_bytes()
+    cut = tmp_path / "cut.stl"
+    cut.write_bytes(data[:100_000])
+    with pytest.raises(MeshError, match=r"not a complete binary STL: its header counts 33680 triangles.*truncated"):
+        load_surface(cut)
+    mesh = trimesh.load(PHANTOM_STL)
+    ascii_stl = tmp_path / "ascii.stl"
+    mesh.export(ascii_stl, file_type="stl_ascii")
+    assert len(load_surface(ascii_stl)[1]) == 33680
+    ascii_stl.write_bytes(ascii_stl.read_bytes()[:len(ascii_stl.read_bytes()) * 9 // 10])
+    with pytest.raises(MeshError, match="ends before its closing 'endsolid' line: the file is truncated"):
+        load_surface(ascii_stl)
+    text = tmp_path / "notes.stl"
+    text.write_text("hello, this is not a mesh\n")
+    with pytest.raises(MeshError, match="not an STL file"):
+        load_surface(text)
+    noise = tmp_path / "noise.stl"
+    noise.write_bytes(np.random.default_rng(0).bytes(5000))
+    with pytest.raises(MeshError, match="truncated or not an STL at all"):
+        load_surface(noise)
+    empty = tmp_path / "empty.stl"
+    empty.write_bytes(b"")
+    with pytest.raises(MeshError, match="the file is empty"):
+        load_surface(empty)
+    ply = tmp_path / "ascii.ply"
+    ply.write_bytes(trimesh.exchange.ply.export_ply(mesh, encoding="ascii"))
+    assert len(load_surface(ply)[1]) == 33680
+    ply.write_bytes(ply.read_bytes()[:len(ply.read_bytes()) * 9 // 10])
+    with pytest.raises(MeshError, match=r"holds only \d+ of 33680 faces its header declares: the file is truncated"):
+        load_surface(ply)
