@@ -177,7 +177,7 @@ def read_golden(stage: str, golden_dir: Path = GOLDEN_DIR) -> dict | None:
         doc = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise InputError(f"{path} is not valid JSON ({exc}); rewrite it with `rbus golden --refresh`") from exc
-    if doc.get("schema") != SCHEMA or doc.get("stage") != stage:
+    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA or doc.get("stage") != stage:
         raise InputError(f"{path} is not a {SCHEMA} file of stage {stage}; rewrite it with `rbus golden --refresh`")
     return doc["figures"]
 

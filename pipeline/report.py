@@ -23,6 +23,7 @@ import numpy as np  # noqa: E402
 from pipeline import summary  # noqa: E402
 from pipeline.params import to_dict  # noqa: E402
 from pipeline import se3  # noqa: E402
+from pipeline.store import StoreError  # noqa: E402
 from pipeline.store.plan import read_plan  # noqa: E402
 from pipeline.store.scan import Scan, read_scan  # noqa: E402
 from registration.report import read_registered_pose  # noqa: E402
@@ -96,10 +97,15 @@ def _run_config(out_dir: Path, scan) -> tuple[dict | None, str]:
     path = out_dir / CONFIG_FILE
     if path.is_file():
         try:
-            return json.loads(path.read_text()), CONFIG_FILE
+            doc = json.loads(path.read_text())
         except json.JSONDecodeError:
-            pass
-    doc = summary.scan_config(scan) if isinstance(scan, Scan) else {}
+            doc = None
+        if isinstance(doc, dict):
+            return doc, CONFIG_FILE
+    try:
+        doc = summary.scan_config(scan) if isinstance(scan, Scan) else {}
+    except StoreError:
+        doc = {}
     return (doc, f"{summary.SCAN_FILE} @config") if doc else (None, "")
 
 
@@ -108,9 +114,11 @@ def _manifests(out_dir: Path) -> list[dict]:
     found = []
     for path in (out_dir / MANIFEST_DIR).glob("*.json"):
         try:
-            found.append(json.loads(path.read_text()))
+            manifest = json.loads(path.read_text())
         except json.JSONDecodeError:
             continue
+        if isinstance(manifest, dict) and isinstance(manifest.get("outputs", {}), dict):
+            found.append(manifest)
     order = [*summary.STAGE_FILES, "report"]
     return sorted(found, key=lambda m: (order.index(m["stage"]) if m.get("stage") in order else len(order),
                                         str(m.get("stage"))))

@@ -72,6 +72,8 @@ def is_up_to_date(stage: Stage, config: RunConfig, out_dir: Path) -> bool:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError:
         return False
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("outputs", {}), dict):
+        return False   # damaged: redo the stage
     if manifest.get("inputs") != input_digest(stage, config, out_dir):
         return False
     for name in stage.outputs:

@@ -24,7 +24,7 @@ from acquisition.robot_model import LINK_NAMES
 from acquisition.tissue import LABEL, TissueModel
 from acquisition.trajectory import Phase
 from pipeline import se3
-from pipeline.store import StoreError
+from pipeline.store import StoreError, json_object
 from pipeline.store.plan import Plan, read_plan
 from pipeline.store.scan import Scan, read_scan
 from pipeline.store.volume import Volume, read_volume
@@ -63,9 +63,11 @@ def plan_figures(plan: Plan) -> dict:
 
 
 def scan_config(scan: Scan) -> dict:
-    """The run config the scan was simulated with (its ``@config`` attribute), or {}."""
+    """The run config the scan was simulated with (its ``@config`` attribute), or {}; a damaged one is a
+    StoreError."""
     text = scan.attrs.get("config")
-    return json.loads(text) if isinstance(text, str) else {}
+    return json_object(text, f"{scan.path} @config", "the scan file is damaged: rerun `rbus scan`") \
+        if isinstance(text, str) else {}
 
 
 def scan_phase_mask(scan: Scan) -> np.ndarray:
@@ -259,15 +261,22 @@ def registration_figures(doc: dict) -> dict:
 def read_registration(path: str | Path) -> dict:
     """``registration.json`` as a dict; a malformed file is a StoreError."""
     try:
-        doc = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise StoreError(f"{path} is not readable JSON ({exc}); rerun `rbus register`") from exc
+        doc = json_object(Path(path).read_text(), str(path), "rerun `rbus register`")
+    except OSError as exc:
+        raise StoreError(f"{path} is not readable ({exc}); rerun `rbus register`") from exc
     if not str(doc.get("schema", "")).startswith("rbus.registration/"):
         raise StoreError(f"{path} is not an rbus registration file (schema {doc.get('schema')!r})")
     return doc
 
 
-READERS = {"plan": read_plan, "scan": lambda path: read_scan(path, with_ground_truth=True),
+def _read_run_scan(path: str | Path) -> Scan:
+    """The run's scan with its truth; a damaged ``@config`` makes it unreadable here (StoreError)."""
+    scan = read_scan(path, with_ground_truth=True)
+    scan_config(scan)
+    return scan
+
+
+READERS = {"plan": read_plan, "scan": _read_run_scan,
            "reconstruct": read_volume, "register": read_registration}
 
 

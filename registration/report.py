@@ -46,11 +46,18 @@ def read_registered_pose(path: str | Path) -> np.ndarray:
         doc = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise InputError(f"{path} is not JSON ({exc}); rerun `rbus register`") from exc
-    if doc.get("schema") != SCHEMA:
-        raise InputError(f"{path} is not a {SCHEMA} file (schema {doc.get('schema')!r})")
+    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
+        schema = doc.get("schema") if isinstance(doc, dict) else f"none: a JSON {type(doc).__name__}"
+        raise InputError(f"{path} is not a {SCHEMA} file (schema {schema!r}); rerun `rbus register`")
+    if "mri_T_base" not in doc:
+        raise InputError(f"{path} has no mri_T_base; rerun `rbus register`")
     if doc.get("status") == "implausible":
         raise InputError(f"{path}: the registration is implausible ({doc.get('implausible')}); not using it")
-    mri_T_base = se3.check_rigid(np.array(doc["mri_T_base"], float), f"{path}: mri_T_base")
+    try:
+        mri_T_base = np.array(doc["mri_T_base"], float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{path}: mri_T_base is not a 4x4 matrix of numbers ({exc}); rerun `rbus register`") from exc
+    mri_T_base = se3.check_rigid(mri_T_base, f"{path}: mri_T_base")
     return se3.inv(mri_T_base)
 
 

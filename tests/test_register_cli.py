@@ -140,3 +140,18 @@ def test_montecarlo_command_writes_json_and_figure(files, tmp_path):
     assert result["success_rate"] == 1.0
     assert all(r["initial_translation_mm"] <= 10.0 and r["initial_rotation_deg"] <= 10.0 for r in result["results"])
     assert (tmp_path / "montecarlo.png").stat().st_size > 10_000
+
+
+def test_a_damaged_scan_config_or_assumed_pose_is_named():
+    """The scan's @config / assumed-pose attributes not JSON: landmarks give way with the reason, the pose
+    is a StoreError naming it (a bare 'Expecting property name ...' from `rbus register` before)."""
+    from pipeline.stages.register import assumed_from_scan, landmarks_from_scan
+    from pipeline.store import StoreError
+    from registration.register import ASSUMED_POSE_ATTR
+    landmarks, why = landmarks_from_scan({"config": "{not json"})
+    assert landmarks is None and "the scan's @config is not valid JSON" in why and "--landmarks" in why
+    landmarks, why = landmarks_from_scan({"config": "[1]"})
+    assert landmarks is None and "not a JSON object" in why
+    with pytest.raises(StoreError, match=f"scan @{ASSUMED_POSE_ATTR} is not a 4x4 JSON matrix"):
+        assumed_from_scan({ASSUMED_POSE_ATTR: "[[1, 0"})
+    assert assumed_from_scan({}) is None

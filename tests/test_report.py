@@ -8,6 +8,7 @@ import json
 import re
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
@@ -22,7 +23,8 @@ from pipeline.store.plan import Plan, write_plan
 from pipeline.store.scan import ScanWriter
 from pipeline.store.volume import Volume, write_volume
 from pipeline.summary import run_summary, tissue_coverage
-from registration.report import write_json
+from pipeline.errors import InputError
+from registration.report import read_registered_pose, write_json
 
 TILT_DEG = 30.0
 FORCES_N = np.array([0.0, 0.0, 2.0, 5.5, 3.0, 1.0, 0.0, 0.0])
@@ -251,3 +253,27 @@ def test_probe_jitter_is_the_deviation_from_the_centred_moving_average():
     rms = np.sqrt(np.mean(np.sum(probe_jitter_m(t, shake) ** 2, axis=1)))
     assert rms == pytest.approx((1 - gain) * amplitude / np.sqrt(2), rel=0.02)
     assert probe_jitter_m(t[:10], line[:10]).shape == (0, 3)   # shorter than a window
+
+
+def test_damaged_json_is_named_not_a_traceback(run_dir):
+    """Valid JSON of the wrong shape (a list) in registration.json, config.json or a manifest, and a scan
+    whose @config is not JSON: the report names the damaged file (AttributeError / JSONDecodeError
+    tracebacks or a bare 'Expecting property name ...' before)."""
+    (run_dir / ".rbus").mkdir()
+    (run_dir / ".rbus" / "plan.json").write_text("[3]")
+    (run_dir / ".rbus" / "scan.json").write_text(json.dumps({"stage": "scan", "seconds": 1.0, "outputs": {"scan.h5": "a"}}))
+    (run_dir / "config.json").write_text("[1]")
+    (run_dir / "registration.json").write_text("[1, 2]")
+    text = write_report(run_dir).read_text()
+    assert re.search(r"`registration.json` could not be read: StoreError: .*registration.json is not a JSON "
+                     r"object \(it holds a list\); rerun `rbus register`", text)
+    assert "| scan | 1.0 | `scan.h5` |" in text and "config from `scan.h5 @config`" in text
+    with h5py.File(run_dir / "scan.h5", "r+") as f:
+        f.attrs["config"] = "{not json"
+    text = write_report(run_dir).read_text()
+    assert re.search(r"`scan.h5` could not be read: StoreError: .*scan.h5 @config is not valid JSON .*rerun `rbus scan`", text)
+    with pytest.raises(InputError, match=r"is not a rbus.registration/1 file \(schema 'none: a JSON list'\)"):
+        read_registered_pose(run_dir / "registration.json")
+    (run_dir / "registration.json").write_text(json.dumps({"schema": "rbus.registration/1", "status": "ok"}))
+    with pytest.raises(InputError, match="has no mri_T_base; rerun `rbus register`"):
+        read_registered_pose(run_dir / "registration.json")

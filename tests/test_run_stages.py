@@ -60,3 +60,14 @@ def test_other_code_redoes_every_stage(tmp_path, monkeypatch):
     assert run_stages(_stages(calls), RunConfig(), tmp_path) == []
     monkeypatch.setattr("pipeline.run.this_source", lambda: "another version")   # e.g. after a pull
     assert run_stages(_stages(calls), RunConfig(), tmp_path) == ["first", "second"]
+
+
+def test_a_damaged_manifest_redoes_its_stage(tmp_path):
+    """A manifest holding valid JSON of the wrong shape is taken as absent (an AttributeError traceback
+    from `rbus run` before)."""
+    calls = []
+    assert run_stages(_stages(calls), RunConfig(), tmp_path) == ["first", "second"]
+    (tmp_path / ".rbus" / "first.json").write_text("[1]")
+    (tmp_path / ".rbus" / "second.json").write_text('{"outputs": [1]}')
+    assert run_stages(_stages(calls), RunConfig(), tmp_path) == ["first", "second"]
+    assert run_stages(_stages(calls), RunConfig(), tmp_path) == []

@@ -27,6 +27,7 @@ from pipeline.config import RunConfig
 from pipeline.params import ConfigError, build
 from pipeline.progress import say
 from pipeline.recording import stage_recording
+from pipeline.store import StoreError, json_object
 from pipeline.store.plan import read_plan
 from pipeline.store.scan import read_scan
 from pipeline.store.volume import read_volume
@@ -40,7 +41,14 @@ REGISTRATION_FILE = "registration.json"
 def assumed_from_scan(attrs: dict) -> np.ndarray | None:
     """The assumed base_T_phantom a scan carries as a JSON attribute, or None."""
     text = attrs.get(ASSUMED_POSE_ATTR)
-    return None if text is None else se3.check_rigid(np.array(json.loads(text), float), f"scan @{ASSUMED_POSE_ATTR}")
+    if text is None:
+        return None
+    try:
+        pose = np.array(json.loads(text), float)
+    except (TypeError, ValueError) as exc:
+        raise StoreError(f"scan @{ASSUMED_POSE_ATTR} is not a 4x4 JSON matrix ({exc}); the scan file is damaged: "
+                         f"rerun `rbus scan`, or pass --base-T-phantom") from exc
+    return se3.check_rigid(pose, f"scan @{ASSUMED_POSE_ATTR}")
 
 
 def landmarks_from_scan(attrs: dict) -> tuple[dict[str, np.ndarray] | None, str]:
@@ -49,7 +57,10 @@ def landmarks_from_scan(attrs: dict) -> tuple[dict[str, np.ndarray] | None, str]
     if "config" not in attrs:
         return None, "the scan names no simulation config; pass --landmarks (JSON mm or tissue .h5)"
     from acquisition.tissue_models import TissueParams, load_tissue_model
-    table = json.loads(attrs["config"])
+    try:
+        table = json_object(attrs["config"], "the scan's @config", "the scan file is damaged")
+    except StoreError as exc:
+        return None, f"{exc}; pass --landmarks"
     try:
         tissue = build(TissueParams, table.get("tissue"), "scan @config", "tissue")
     except ConfigError as exc:

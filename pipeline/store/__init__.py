@@ -12,6 +12,7 @@ running (``scan.h5``) carry ``complete = False`` until their writer closes them.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 from pathlib import Path
 from typing import Iterator
@@ -107,6 +108,18 @@ def transforms(f: h5py.File, name: str) -> np.ndarray:
         return se3.check_rigid(T, f"{f.filename}:{name}")
     except se3.TransformError as exc:
         raise StoreError(str(exc)) from exc
+
+
+def json_object(text: str | bytes, where: str, fix: str) -> dict:
+    """``text`` parsed as a JSON object; anything else (not JSON, or a list or number) is a StoreError
+    naming ``where`` (the file or attribute) and ``fix``."""
+    try:
+        value = json.loads(text)
+    except (TypeError, ValueError) as exc:
+        raise StoreError(f"{where} is not valid JSON ({exc}); {fix}") from exc
+    if not isinstance(value, dict):
+        raise StoreError(f"{where} is not a JSON object (it holds a {type(value).__name__}); {fix}")
+    return value
 
 
 def text_attr(f: h5py.File | h5py.Group, name: str, default: str | None = None) -> str:

@@ -109,5 +109,6 @@ def read_volume(path: str | Path) -> Volume:
         return Volume(data=data.astype(np.float32), weight=arrays["weight"].astype(np.float32),
                       mask=arrays["mask"].astype(bool), filled=arrays["filled"].astype(bool), spacing_m=spacing,
                       origin_m=origin, direction=direction, method=store.text_attr(f, "method", ""),
-                      parameters=json.loads(store.text_attr(f, "parameters", "{}")),
+                      parameters=store.json_object(store.text_attr(f, "parameters", "{}"), f"{path} @parameters",
+                                                   "rerun `rbus reconstruct`"),
                       source=store.text_attr(f, "source", ""), base_frame=store.text_attr(f, "base_frame", "base"))
