@@ -159,3 +159,23 @@ def test_truncated_scan_is_refused_at_once(tmp_path):
     path.write_bytes(path.read_bytes()[:2048])
     with pytest.raises(store.StoreError, match="truncated"):
         read_scan(path)
+
+
+def test_damaged_row_counts_are_refused(tmp_path):
+    """/rows_written negative, misshaped, or beyond the control rows present: a StoreError naming it.
+    A negative frame count sliced frames off the end (ds[:-3]: 3 of 6 frames read back, silently)."""
+    path = tmp_path / "scan.h5"
+    with _writer(path) as w:
+        for i in range(6):
+            w.append_frame(_frame(i))
+            w.append_control({"q": np.zeros(7)})
+    assert read_scan(path).n_frames == 6
+    for counts, message in (([-3, 6], "negative"), ([6, 9], r"/control/q has \d+ rows but the scan has 9 control"),
+                            ([6, 6, 6], "must be two integer counts")):
+        damaged = tmp_path / f"damaged{len(counts)}{counts[0]}.h5"
+        damaged.write_bytes(path.read_bytes())
+        with h5py.File(damaged, "r+") as f:
+            del f["rows_written"]
+            f["rows_written"] = np.array(counts, np.int64)
+        with pytest.raises(store.StoreError, match=message):
+            read_scan(damaged)

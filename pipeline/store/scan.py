@@ -333,15 +333,26 @@ def read_scan(path: str | Path, require_complete: bool = False, with_ground_trut
             if f"frames/{name}" not in f:
                 raise store.StoreError(f"{path}: missing frame field /frames/{name}")
         if "rows_written" in f:
-            n, m = (int(count) for count in f["rows_written"][()])
+            counts = np.asarray(f["rows_written"][()])
+            if counts.shape != (2,) or counts.dtype.kind not in "iu":
+                raise store.StoreError(f"{path}: /rows_written must be two integer counts (frames, control rows), "
+                                       f"got {counts.dtype} {counts.shape}; the file is damaged")
+            n, m = (int(count) for count in counts)
         else:   # written before /rows_written existed: the attributes were the counts
             n, m = int(f.attrs.get("n_frames", len(f["frames/time"]))), int(f.attrs.get("n_control", 0))
+        if n < 0 or m < 0:   # a negative count would slice rows off the end ([:-3]) instead of failing
+            raise store.StoreError(f"{path}: the row counts ({n} frames, {m} control rows) are negative; "
+                                   f"the file is damaged")
         frames = {}
         for name, ds in f["frames"].items():
             if len(ds) < n:
                 raise store.StoreError(f"{path}: /frames/{name} has {len(ds)} rows but the scan has {n} frames")
             frames[name] = ds[:n]
-        control = {name: ds[:m] for name, ds in f["control"].items()} if "control" in f else {}
+        control = {}
+        for name, ds in (f["control"].items() if "control" in f else ()):
+            if len(ds) < m:
+                raise store.StoreError(f"{path}: /control/{name} has {len(ds)} rows but the scan has {m} control rows")
+            control[name] = ds[:m]
         if n == 0:
             raise store.StoreError(f"{path} holds no frames; the scan stopped before its first image")
         try:
