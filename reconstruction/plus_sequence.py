@@ -192,6 +192,9 @@ def write_sequence(path: str | Path, seq: PlusSequence, compress: bool = True,
                    image_frame: str = frame_names.IMAGE_FRAME) -> Path:
     """Write ``seq`` as ``.igs.mha``/``.mha`` (MetaImage) or ``.seq.nrrd`` (NRRD), transforms in mm."""
     path = Path(path)
+    if path.suffix.lower() not in (".mha", ".nrrd"):
+        raise SequenceError(f"{path}: unknown sequence format {path.suffix or '(no suffix)'!r}; name the file "
+                            f".igs.mha, .mha (MetaImage) or .seq.nrrd (NRRD), which PLUS and 3D Slicer read")
     images = np.ascontiguousarray(seq.images)
     if images.ndim != 3:
         raise SequenceError(f"{path}: frames must be (N, H, W), got shape {images.shape}")

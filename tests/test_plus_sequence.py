@@ -136,3 +136,12 @@ def test_metaimage_external_data_and_types(tmp_path):
                                       "ElementDataFile = LOCAL\n")
     with pytest.raises(MetaImageError, match="ElementType"):
         read_metaimage(tmp_path / "bad.mha")
+
+
+def test_an_unknown_suffix_is_refused(tmp_path):
+    """`rbus export scan.h5 --out scan.txt` wrote a MetaImage named .txt, which no reader (rbus
+    reconstruct, PLUS, Slicer) takes as a sequence; the suffix decides the format, so others are refused."""
+    for name in ("s.txt", "s.igs", "s"):
+        with pytest.raises(SequenceError, match="unknown sequence format .*name the file .igs.mha, .mha"):
+            write_sequence(tmp_path / name, make_sequence())
+        assert not (tmp_path / name).exists()
