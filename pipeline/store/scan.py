@@ -131,7 +131,8 @@ class _Rows:
     def put(self, row: int, value) -> None:
         """Store row ``row`` (allocated): ``value`` shaped ``row_shape`` (or reshapable to it), cast to the
         dataset's dtype."""
-        if np.shape(value) != self.row_shape:
+        # a Python number is a scalar row (np.shape of one converts it to an array: 1.4 us)
+        if (() if isinstance(value, (int, float)) else np.shape(value)) != self.row_shape:
             value = np.reshape(value, self.row_shape)
         self._chunks[row // self._chunk_rows][row % self._chunk_rows] = value
 
@@ -196,6 +197,7 @@ class ScanWriter:
                  "time": ((), np.float64), **(frame_fields or {})}
         self._frame_names = tuple(specs)
         self._control_names = tuple(control_fields or {})
+        self._declared = {"frames": frozenset(self._frame_names), "control": frozenset(self._control_names)}
         truth = f.create_group("ground_truth")
         for name, value in (ground_truth or {}).items():
             truth[name] = np.asarray(value)
@@ -225,7 +227,7 @@ class ScanWriter:
     def append_frame(self, values: dict[str, np.ndarray]) -> None:
         """Append one frame; every declared frame field must be given. In the file (and counted) before
         returning."""
-        self._check("frames", self._frame_names, values, self._n_frames)
+        self._check("frames", values, self._n_frames)
         row = self._n_frames
         if row == self._frames_allocated:
             self._frames_allocated = row + FRAME_BLOCK
@@ -237,14 +239,14 @@ class ScanWriter:
 
     def append_control(self, values: dict[str, np.ndarray]) -> None:
         """Append one control-rate row (counted with the next frame)."""
-        self._check("control", self._control_names, values, self._n_control)
+        self._check("control", values, self._n_control)
         self.append_control_rows({name: np.asarray(values[name])[None] for name in self._control_names})
 
     def append_control_rows(self, rows: dict[str, np.ndarray]) -> None:
         """Append a block of control-rate rows at once, each field (k, ...) (one copy per field, so a
         200 Hz log costs little); counted in /rows_written with the next frame."""
-        missing = set(self._control_names) ^ set(rows)
-        if missing:
+        if rows.keys() != self._declared["control"]:
+            missing = set(self._control_names) ^ set(rows)
             raise ValueError(f"{self.path}: control block: fields {sorted(missing)} missing or undeclared")
         k = len(rows[self._control_names[0]]) if self._control_names else 0
         if k == 0:
@@ -254,7 +256,10 @@ class ScanWriter:
             self._control_allocated = -(-(row + k) // CONTROL_BLOCK_ROWS) * CONTROL_BLOCK_ROWS
             self._allocate(self._control_rows, self._control_allocated, row)
         for name, column in zip(self._control_names, self._control_rows):
-            column.put_rows(row, np.reshape(rows[name], (k, *column.row_shape)))
+            values = rows[name]
+            if not (isinstance(values, np.ndarray) and values.shape == (k, *column.row_shape)):
+                values = np.reshape(values, (k, *column.row_shape))
+            column.put_rows(row, values)
         self._n_control += k
 
     def _allocate(self, columns: tuple[_Rows, ...], rows: int, done_rows: int) -> None:
@@ -271,10 +276,11 @@ class ScanWriter:
             column.attach(number, np.frombuffer(mapped, column.dtype, column.chunk_bytes // column.dtype.itemsize,
                                                 offset - start), done_rows)
 
-    def _check(self, group: str, names: tuple, values: dict, row: int) -> None:
-        if len(values) != len(names) or not all(name in values for name in names):
-            missing = set(names) - set(values)
-            extra = set(values) - set(names)
+    def _check(self, group: str, values: dict, row: int) -> None:
+        names = self._declared[group]
+        if values.keys() != names:
+            missing = names - set(values)
+            extra = set(values) - names
             raise ValueError(f"{self.path}: {group} row {row}: missing fields {sorted(missing)}, "
                              f"undeclared fields {sorted(extra)}")
 
