@@ -126,5 +126,5 @@ def check_memory(grid: VolumeGrid, max_memory_bytes: float | None = None,
         f"the volume of {grid.size[0]} x {grid.size[1]} x {grid.size[2]} voxels at spacing "
         f"{' x '.join(f'{s * 1e3:g}' for s in grid.spacing_m)} mm needs {need / 2**30:.2f} GiB, more than the "
         f"{limit / 2**30:.2f} GiB allowed; use a spacing of at least "
-        f"{' x '.join(f'{s:g}' for s in spacing_mm)} mm (--spacing-mm / [reconstruct] spacing_mm) or a smaller "
-        f"region")
+        f"{' x '.join(f'{s:g}' for s in spacing_mm)} mm (--spacing-mm, or [reconstruct] spacing_m in metres), "
+        f"a smaller region, or a larger [reconstruct] max_memory_gb")

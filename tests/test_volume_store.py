@@ -100,3 +100,9 @@ def test_too_large_volume_is_refused_with_a_spacing_that_fits():
     fits = VolumeGrid(origin_m=(0, 0, 0), spacing_m=(suggested,) * 3,
                       size=tuple(int(np.ceil(n * scale)) for n in grid.size))
     check_memory(fits, max_memory_bytes=2**30)
+    # the config keys it names are the [reconstruct] section's (it named a spacing_mm, which is not one)
+    from dataclasses import fields
+    from pipeline.config import RunConfig
+    section = type(RunConfig().reconstruct)
+    named = re.findall(r"\[reconstruct\] (\w+)", message)
+    assert named and set(named) <= {f.name for f in fields(section)}, named
