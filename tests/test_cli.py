@@ -40,7 +40,7 @@ def test_view_without_recording_is_a_clear_error(tmp_path, capsys):
 def test_view_without_display_says_how(tmp_path, capsys, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    (tmp_path / "run.rrd").write_bytes(b"")
+    (tmp_path / "run.rrd").write_bytes(b"RRF2\x00\x29\x00\x00")   # a recording's header
     assert main(["view", str(tmp_path)]) == 0
     assert "rerun run.rrd" in capsys.readouterr().out
 
@@ -94,3 +94,22 @@ def test_an_out_path_the_file_system_refuses_is_a_clear_error(tmp_path, capsys):
     assert str(folder) in error and "remove the folder" in error
     error = cli.path_error_message(PermissionError(13, "Permission denied", "/x/y"))
     assert error.startswith("/x/y: Permission denied;") and "change its permissions" in error
+
+
+def test_view_refuses_a_file_that_is_not_a_recording(tmp_path, capsys):
+    """Rerun's viewer opens an empty or foreign .rrd without a word and shows nothing: refused with why."""
+    import rerun as rr
+    real = tmp_path / "real.rrd"
+    recording = rr.RecordingStream("rbus-test")
+    recording.save(str(real))
+    recording.log("x", rr.Scalars(1.0))
+    recording.flush()
+    recording.disconnect()
+    from pipeline.commands.view import check_recording
+    check_recording(real)
+    (tmp_path / "run.rrd").write_bytes(b"")
+    assert main(["view", str(tmp_path)]) == 2
+    assert "run.rrd is empty" in capsys.readouterr().err
+    (tmp_path / "notes.rrd").write_text("not a recording\n")
+    assert main(["view", str(tmp_path / "notes.rrd"), "--web"]) == 2
+    assert "is not a Rerun recording (it starts with b'not '" in capsys.readouterr().err

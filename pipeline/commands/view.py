@@ -52,10 +52,26 @@ def how_to_open(path: Path, run_dir: Path, web_port: int = 9090, grpc_port: int 
             f"  as pictures, without any screen:  scripts/screenshot-recording.sh {run_dir}")
 
 
+RRD_MAGIC = b"RRF"   # every .rrd starts with RRF0 / RRF1 / RRF2 (the encoding's version)
+
+
+def check_recording(path: Path) -> None:
+    """Refuse a file that is not a Rerun recording: Rerun's viewer opens one without a word and shows nothing."""
+    with path.open("rb") as f:
+        head = f.read(4)
+    if not head:
+        raise InputError(f"{path} is empty: the stage was stopped before it logged anything; run it again "
+                         f"(`rbus run --out DIR` resumes)")
+    if not head.startswith(RRD_MAGIC):
+        raise InputError(f"{path} is not a Rerun recording (it starts with {head!r}, not {RRD_MAGIC!r}...); "
+                         f"pass a run folder or the run.rrd an rbus stage wrote")
+
+
 def run(args: argparse.Namespace) -> int:
     path = args.dir / "run.rrd" if args.dir.is_dir() else args.dir
     if not path.is_file():
         raise InputError(f"{path} does not exist; run `rbus run --out {args.dir}` (or a stage) first")
+    check_recording(path)
     if args.web:
         print(f"Serving {path} to a browser: open {web_url(args.web_port, args.grpc_port)} (Ctrl-C stops)",
               flush=True)
