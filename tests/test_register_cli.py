@@ -155,3 +155,25 @@ def test_a_damaged_scan_config_or_assumed_pose_is_named():
     with pytest.raises(StoreError, match=f"scan @{ASSUMED_POSE_ATTR} is not a 4x4 JSON matrix"):
         assumed_from_scan({ASSUMED_POSE_ATTR: "[[1, 0"})
     assert assumed_from_scan({}) is None
+
+
+def test_a_relative_plan_file_of_the_scan_is_not_read_from_here(files, tmp_path, monkeypatch):
+    """A scan written with a relative @plan_file ('plan.h5', relative to the folder the scan ran in)
+    registered from another folder holding some other plan.h5: that plan's pose and surface were taken
+    silently (970 mm of 'calibration error' on a golden scan); now only an absolute @plan_file counts."""
+    root, case, assumed = files
+    scan = dataclasses.replace(case.scan, attrs={**case.scan.attrs, ASSUMED_POSE_ATTR: json.dumps(assumed.tolist()),
+                                                 "plan_file": "plan.h5"})
+    write_scan(tmp_path / "scan.h5", scan)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    decoy = make_plan(case.vertices_m, case.faces, PlanParams(path="line", length_m=0.02, drop_misses=True),
+                      se3.make(np.eye(3), [1.0, 0.0, 0.0]))
+    write_plan(elsewhere / "plan.h5", decoy)
+    monkeypatch.chdir(elsewhere)
+    out = tmp_path / "out" / "registration.json"
+    assert main(["register", "--scan", str(tmp_path / "scan.h5"), "--mri", str(root / "skin.stl"),
+                 "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert "plan.h5" not in doc["inputs"]["assumed_base_T_phantom"]   # the decoy's pose was the start
+    assert doc["initial_pose_error"]["translation_mm"] == pytest.approx(6.0, rel=1e-6)   # the scan's own start

@@ -3,7 +3,8 @@
 Inputs and where their defaults come from:
 
 - the scan (tracked poses, confidence maps, measured indentation): ``out_dir/scan.h5``;
-- the plan: given, else the scan's ``@plan_file`` when that exists, else ``out_dir/plan.h5`` if present;
+- the plan: given, else the scan's ``@plan_file`` when that is an absolute path to a file (a relative one
+  was relative to the scan's working folder), else ``out_dir/plan.h5`` if present;
 - the MRI skin mesh (phantom = MRI frame, metres): given, else the plan's surface;
 - the assumed ``base_T_phantom`` (the start): given, else the plan's, else the scan attribute
   :data:`registration.register.ASSUMED_POSE_ATTR`; none at all starts from a global alignment;
@@ -79,8 +80,11 @@ def run(config: RunConfig, out_dir: str | Path, *, scan_file: str | Path | None 
     params = config.register
     scan_path = Path(scan_file) if scan_file is not None else out_dir / "scan.h5"
     scan = read_scan(scan_path, with_ground_truth=True)
-    if plan_file is None and Path(str(scan.attrs.get("plan_file", ""))).is_file():
-        plan_file = scan.attrs["plan_file"]
+    recorded = Path(str(scan.attrs.get("plan_file", "")))
+    # a relative @plan_file (older scans) was relative to the working folder of the scan, unknown here:
+    # taken from this one it may name another plan (another surface and pose), so only absolute ones count
+    if plan_file is None and recorded.is_absolute() and recorded.is_file():
+        plan_file = recorded
     plan_path = Path(plan_file) if plan_file is not None else out_dir / "plan.h5"
     plan = read_plan(plan_path, with_ground_truth=True) if (plan_file is not None or plan_path.is_file()) else None
     inputs = {"scan": str(scan_path)}

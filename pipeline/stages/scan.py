@@ -181,7 +181,8 @@ def run(config: RunConfig, out_dir: str | Path, plan_file: str | Path | None = N
     path = Path(scan_file) if scan_file is not None else out_dir / SCAN_FILE
     plan = read_plan(plan_path, with_ground_truth=True)
     truth = plan.true_base_T_phantom if plan.true_base_T_phantom is not None else true_base_T_phantom(config.placement)
-    attrs = {"plan_file": str(plan_path), "variant": plan.variant, "servo": bool(config.servo.enabled),
+    # absolute: a relative path would be read against the reader's working folder, not the scan's
+    attrs = {"plan_file": str(plan_path.resolve()), "variant": plan.variant, "servo": bool(config.servo.enabled),
              "controller": config.servo.controller, "seed": config.seed, "config": to_dict(config),
              "feature_names": list(FEATURE_NAMES)}
     writer = open_scan_file(path, truth, attrs, overwrite=force)
