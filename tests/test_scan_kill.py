@@ -60,3 +60,31 @@ def test_sigkill_mid_scan_leaves_every_frame_readable(tmp_path):
     # an interrupted scan is not "finished": rbus scan may replace it without --force
     with pytest.raises(ValueError, match="unfinished"):
         read_scan(scan_file, require_complete=True)
+
+
+def test_ctrl_c_mid_scan_says_so_in_the_file(tmp_path, monkeypatch):
+    """Ctrl-C (KeyboardInterrupt) in the loop: scan.h5 is left unfinished with every frame so far and
+    stop_reason 'interrupted ...' (no stop_reason at all before: the report said 'stop: n/a')."""
+    from acquisition.trajectory import Phase
+    from pipeline.stages.scan import open_scan_file, prepare, scan_to_file
+    monkeypatch.chdir(tmp_path)   # MuJoCo may write MUJOCO_LOG.TXT into the working folder
+    (tmp_path / "config.toml").write_text(SHORT_SCAN_TOML)
+    cfg = load_config(tmp_path / "config.toml")
+    phantom = planned_phantom(cfg)
+    loop = prepare(cfg, phantom.plan, phantom.tissue, phantom.true_base_T_phantom, cfg.seed)
+    stop_s = loop.trajectory.starts[Phase.SCAN] + 0.3
+    fri = loop.session.fri
+    command = fri.command
+
+    def command_until_ctrl_c(tau):
+        if fri.time_s >= stop_s:
+            raise KeyboardInterrupt
+        command(tau)
+
+    fri.command = command_until_ctrl_c
+    writer = open_scan_file(tmp_path / "scan.h5", phantom.true_base_T_phantom, {}, overwrite=False)
+    with pytest.raises(KeyboardInterrupt):
+        scan_to_file(loop, writer)
+    scan = read_scan(tmp_path / "scan.h5")
+    assert not scan.complete and scan.attrs["stop_reason"] == "interrupted (Ctrl-C / SIGINT)"
+    assert scan.n_frames >= 0.3 * cfg.scan.image_rate_hz and scan.frames["time"][-1] <= stop_s

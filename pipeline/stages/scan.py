@@ -110,7 +110,8 @@ def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStre
     """Run ``loop``, appending every frame (in the file when appended) and the control log to ``writer`` (and logging to
     ``rec``); closes the writer, marking the scan complete. Control rows go to the writer in blocks, one
     per frame. If the physics becomes unstable (:class:`acquisition.contact.SimulationUnstableError`), the
-    file is closed unfinished with its message as ``stop_reason`` and the error raised."""
+    file is closed unfinished with its message as ``stop_reason`` and the error raised; on Ctrl-C (KeyboardInterrupt)
+    too, with ``stop_reason`` 'interrupted ...' (the control rows since the last frame are not written)."""
     pending: list[dict] = []
     last_logged = [-np.inf]
 
@@ -142,6 +143,9 @@ def scan_to_file(loop: ClosedLoopScan, writer: ScanWriter, rec: rr.RecordingStre
         except SimulationUnstableError as exc:   # left unfinished, with every frame and control row so far
             write_pending()
             writer.set_attrs({"stop_reason": str(exc)})
+            raise
+        except KeyboardInterrupt:   # Ctrl-C may have come inside a write: the buffered rows are left out
+            writer.set_attrs({"stop_reason": "interrupted (Ctrl-C / SIGINT)"})
             raise
         write_pending()
         writer.set_attrs({"stop_reason": result.stop_reason, **closest_bed_attrs(result)})
