@@ -9,7 +9,7 @@ import rerun as rr
 from pipeline.recording import recording_id, rerun_cli, stage_recording
 
 
-def test_stages_merge_into_one_recording(tmp_path):
+def test_stages_merge_into_one_recording(tmp_path, monkeypatch):
     with stage_recording(tmp_path, "plan") as rec:
         rec.log("world/plan/path", rr.LineStrips3D([[[0, 0, 0], [1, 0, 0]]]))
     with stage_recording(tmp_path, "scan") as rec:
@@ -19,7 +19,11 @@ def test_stages_merge_into_one_recording(tmp_path):
     printed = subprocess.run([rerun_cli(), "rrd", "print", str(tmp_path / "run.rrd")], capture_output=True,
                              text=True, check=True).stdout
     assert "/world/plan/path" in printed and "/plots/confidence" in printed
-    assert recording_id(tmp_path) == recording_id(tmp_path / "." )
+    # the same folder spelled another way (relative, through '..') is the same recording; pathlib already
+    # drops a '.', so tmp_path / "." compared the function with itself
+    (tmp_path / "sub").mkdir()
+    monkeypatch.chdir(tmp_path.parent)
+    assert recording_id(tmp_path) == recording_id(tmp_path.name) == recording_id(tmp_path / "sub" / "..")
     assert recording_id(tmp_path) != recording_id(tmp_path / "other")
 
 
