@@ -90,7 +90,7 @@ def overlay_figure(path: Path, registration: Registration, target: SkinTarget) -
     for row, (title, T) in enumerate(stages):
         p = 1e3 * se3.apply(T, points)
         d = signed_distance_mm(points, T, target)
-        lim = max(1.0, float(np.percentile(np.abs(d), 95)))
+        lim = max(1.0, float(np.percentile(np.abs(d), 95))) if len(d) else 1.0   # no contact points: no scale
         for col, (i, j, view) in enumerate(((0, 2, "side (x-z)"), (0, 1, "from below (x-y)"))):
             ax = axes[row, col]
             ax.scatter(skin[:, i], skin[:, j], s=0.3, c="0.8")
@@ -234,6 +234,6 @@ def log_overlay(rec: rr.RecordingStream, registration: Registration, target: Ski
     points = registration.contacts.points_m
     if len(points):
         d = signed_distance_mm(points, registration.mri_T_base, target)
-        lim = max(1.0, float(np.percentile(np.abs(d), 95)))
+        lim = max(1.0, float(np.percentile(np.abs(d), 95))) if len(d) else 1.0   # no contact points: no scale
         colours = (255 * plt.get_cmap("coolwarm")((d / lim + 1) / 2)[:, :3]).astype(np.uint8)
         rec.log("world/registration/contact_points", rr.Points3D(points, colors=colours, radii=0.0004), static=True)

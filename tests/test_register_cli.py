@@ -177,3 +177,23 @@ def test_a_relative_plan_file_of_the_scan_is_not_read_from_here(files, tmp_path,
     doc = json.loads(out.read_text())
     assert "plan.h5" not in doc["inputs"]["assumed_base_T_phantom"]   # the decoy's pose was the start
     assert doc["initial_pose_error"]["translation_mm"] == pytest.approx(6.0, rel=1e-6)   # the scan's own start
+
+
+def test_a_scan_that_never_coupled_is_reported_not_a_traceback(files, tmp_path):
+    """No frame coupled (confidence 0 everywhere: the probe never touched the skin): 0 contact points, the
+    assumed pose kept, status under-constrained with the reason, and the figures drawn (an IndexError from
+    np.percentile of no distances in the overlay figure before)."""
+    root, case, assumed = files
+    frames = {**case.scan.frames, "confidence": np.zeros_like(case.scan.frames["confidence"])}
+    scan = dataclasses.replace(case.scan, frames=frames,
+                               attrs={**case.scan.attrs, ASSUMED_POSE_ATTR: json.dumps(assumed.tolist())})
+    write_scan(tmp_path / "scan.h5", scan)
+    out = tmp_path / "out" / "registration.json"
+    assert main(["register", "--scan", str(tmp_path / "scan.h5"), "--mri", str(root / "skin.stl"),
+                 "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["status"] == "under-constrained" and doc["contact_points"]["n"] == 0
+    np.testing.assert_allclose(np.array(doc["mri_T_base"]), se3.inv(assumed), atol=1e-12)
+    assert "only 0 contact points" in (tmp_path / "out" / "registration.md").read_text()
+    for name in doc["figures"].values():
+        assert (tmp_path / "out" / name).stat().st_size > 1000
