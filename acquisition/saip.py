@@ -44,7 +44,7 @@ import numpy as np
 import pinocchio as pin
 
 from acquisition.robot_model import RobotModel
-from acquisition.spatial_spring import SpatialSpring, _spring_between, co_stiffness
+from acquisition.spatial_spring import SpatialSpring, co_stiffness, spring_between
 from pipeline.params import param
 
 
@@ -115,7 +115,7 @@ def _saip_step(q, dq, books, base_T_desired, base_T_probe, Go, Gt, Gc, nullspace
     lower and upper start, dq_max and tau_max; ``constants`` the period, epsilon, the limit stiffness per
     inertia, Emax, Pmax, the tank cap and the gravity field (3). Returns tau, T, lambda, beta, P_m, P_c, the
     springs' energy V (unscaled) and the scaled spatial-spring wrench lambda W (6,) in the probe frame."""
-    V, W = _spring_between(base_T_desired, base_T_probe, Go, Gt, Gc)
+    V, W = spring_between(base_T_desired, base_T_probe, Go, Gt, Gc)
     if nullspace:
         V += V_ns
     n = q.shape[0]

@@ -81,8 +81,10 @@ def _spring_terms(R, p, Go, Gt, Gc):
 
 
 @numba.njit(cache=True)
-def _spring_between(base_T_desired, base_T_current, Go, Gt, Gc):
-    """:func:`_spring_terms` at d_T_c = base_T_desired^-1 base_T_current (both (4, 4))."""
+def spring_between(base_T_desired, base_T_current, Go, Gt, Gc):
+    """:func:`_spring_terms` at d_T_c = base_T_desired^-1 base_T_current (both (4, 4)): the compiled kernel
+    of :meth:`SpatialSpring.between`, for compiled callers (the SAIP step) with the co-stiffnesses Go, Gt,
+    Gc (3, 3) of :func:`co_stiffness`."""
     R = np.empty((3, 3))
     p = np.empty(3)
     for a in range(3):
@@ -130,7 +132,7 @@ class SpatialSpring:
     def between(self, base_T_desired: np.ndarray, base_T_current: np.ndarray) -> tuple[float, np.ndarray]:
         """:meth:`potential_and_wrench` of frame c at ``base_T_current`` against d at ``base_T_desired``
         ((4, 4) each, C-contiguous float64), in one compiled call (the controller's per-period use)."""
-        return _spring_between(base_T_desired, base_T_current, *self._G)
+        return spring_between(base_T_desired, base_T_current, *self._G)
 
     def potential(self, d_T_c: np.ndarray) -> float:
         """Energy stored in the spring (J) at relative pose d_T_c (4, 4); zero at d_T_c = I."""
