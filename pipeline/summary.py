@@ -242,7 +242,7 @@ def registration_figures(doc: dict) -> dict:
     (from ``registration.json``; lengths converted back to metres, angles to radians)."""
     out = {"status": doc.get("status", ""), "start": doc.get("start", ""),
            "contact_points": doc.get("contact_points", {}).get("n"),
-           "icp_inlier_rmse_m": 1e-3 * doc["icp"]["inlier_rmse_mm"] if "icp" in doc else None,
+           "icp_inlier_rmse_m": 1e-3 * rmse if (rmse := doc.get("icp", {}).get("inlier_rmse_mm")) is not None else None,
            "free_directions": [d.get("description", "") for d in
                                doc.get("observability", {}).get("free_directions", [])]}
     for key in ("pose_error", "initial_pose_error", "correction"):

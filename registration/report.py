@@ -25,12 +25,15 @@ SCHEMA = "rbus.registration/1"
 
 
 def write_json(path: Path, evaluation: dict, inputs: dict) -> Path:
-    """``registration.json``: the evaluation (``mri_T_base`` first) plus the inputs it came from."""
+    """``registration.json``: the evaluation (``mri_T_base`` first) plus the inputs it came from; a figure
+    that is not a finite number (the ICP's inlier RMSE without inliers) is written as null, since JSON has
+    no NaN or infinity (other readers, jq or JavaScript, refuse them)."""
     doc = {"schema": SCHEMA, "mri_T_base": evaluation["mri_T_base"], "frames": "mri_T_base maps base (robot) "
            "coordinates, metres, to phantom = MRI coordinates, metres", **evaluation, "inputs": inputs}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(doc, indent=2, default=_plain) + "\n")
+    plain = json.loads(json.dumps(doc, default=_plain))
+    tmp.write_text(json.dumps(_null_if_not_finite(plain), indent=2, allow_nan=False) + "\n")
     tmp.replace(path)
     return path
 
@@ -59,6 +62,17 @@ def read_registered_pose(path: str | Path) -> np.ndarray:
         raise InputError(f"{path}: mri_T_base is not a 4x4 matrix of numbers ({exc}); rerun `rbus register`") from exc
     mri_T_base = se3.check_rigid(mri_T_base, f"{path}: mri_T_base")
     return se3.inv(mri_T_base)
+
+
+def _null_if_not_finite(value):
+    """``value`` (plain JSON types) with every NaN or infinite float replaced by None."""
+    if isinstance(value, dict):
+        return {k: _null_if_not_finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_null_if_not_finite(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
 
 
 def _plain(value):

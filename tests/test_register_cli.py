@@ -14,6 +14,7 @@ from pipeline.cli import main
 from acquisition.planning import PlanParams
 from pipeline.stages.plan import make_plan
 from pipeline.store.plan import write_plan
+from pipeline.summary import registration_figures
 from pipeline.store.volume import Volume, write_volume
 from registration.register import ASSUMED_POSE_ATTR
 from registration.report import read_registered_pose
@@ -191,9 +192,14 @@ def test_a_scan_that_never_coupled_is_reported_not_a_traceback(files, tmp_path):
     out = tmp_path / "out" / "registration.json"
     assert main(["register", "--scan", str(tmp_path / "scan.h5"), "--mri", str(root / "skin.stl"),
                  "--out", str(out)]) == 0
-    doc = json.loads(out.read_text())
+    doc = json.loads(out.read_text(), parse_constant=_refuse)   # standard JSON: no NaN (jq, JavaScript)
     assert doc["status"] == "under-constrained" and doc["contact_points"]["n"] == 0
+    assert doc["icp"]["inlier_rmse_mm"] is None and registration_figures(doc)["icp_inlier_rmse_m"] is None
     np.testing.assert_allclose(np.array(doc["mri_T_base"]), se3.inv(assumed), atol=1e-12)
     assert "only 0 contact points" in (tmp_path / "out" / "registration.md").read_text()
     for name in doc["figures"].values():
         assert (tmp_path / "out" / name).stat().st_size > 1000
+
+
+def _refuse(constant):
+    raise ValueError(f"{constant} is not standard JSON")
