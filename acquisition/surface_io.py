@@ -57,7 +57,8 @@ def load_surface(path: str | Path, units: str = "mm",
         raise InputError(f"units={units!r} is not known; use 'mm' (the default, what CAD and MRI tools "
                          f"write) or 'm'")
     if not path.is_file():
-        raise FileNotFoundError(f"surface file {path} does not exist; pass an existing STL/OBJ/PLY mesh "
+        where = "" if path.is_absolute() else f" (a relative path is read from the current folder, {Path.cwd()})"
+        raise FileNotFoundError(f"surface file {path} does not exist{where}; pass an existing STL/OBJ/PLY mesh "
                                 f"or NIfTI/NRRD volume")
     suffix = suffix_of(path)
     if suffix in VOLUME_SUFFIXES:

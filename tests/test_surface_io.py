@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import nrrd
 import numpy as np
 import pytest
@@ -62,13 +64,17 @@ def test_a_mesh_in_the_wrong_unit_is_refused_with_the_fix(tmp_path):
         load_surface(PHANTOM_STL, units="inch")
 
 
-def test_unknown_extension_missing_file_and_empty_mesh_are_refused(tmp_path):
+def test_unknown_extension_missing_file_and_empty_mesh_are_refused(tmp_path, monkeypatch):
     odd = tmp_path / "surface.xyz"
     odd.write_text("1 2 3\n")
     with pytest.raises(InputError, match="unknown surface file type '.xyz'"):
         load_surface(odd)
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError) as absolute:
         load_surface(tmp_path / "absent.stl")
+    assert "relative path" not in str(absolute.value)
+    monkeypatch.chdir(tmp_path)   # a relative path: the message says which folder it was looked for in
+    with pytest.raises(FileNotFoundError, match=f"read from the current folder, {re.escape(str(tmp_path))}"):
+        load_surface("data/absent.stl")
     empty = tmp_path / "empty.obj"
     empty.write_text("# nothing\n")
     with pytest.raises(MeshError, match="empty"):
