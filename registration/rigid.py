@@ -152,8 +152,8 @@ def register_rigid(points_m: np.ndarray, outward_normals: np.ndarray, target: Sk
     results = []
     if start in ("assumed", "auto"):
         results.append(refined("assumed", se3.check_rigid(assumed_mri_T_base, "assumed mri_T_base")))
-    if start == "global" or results[0].fitness < min_fitness or np.rad2deg(
-            se3.distance(se3.inv(results[0].mri_T_base), se3.inv(assumed_mri_T_base))[1]) > max_correction_deg:
+    if start == "global" or start == "auto" and (results[0].fitness < min_fitness or np.rad2deg(
+            se3.distance(se3.inv(results[0].mri_T_base), se3.inv(assumed_mri_T_base))[1]) > max_correction_deg):
         aligned = global_alignment(points_m, outward_normals, target, seed=seed)
         results += [refined("global", turn @ aligned) for turn in symmetry_turns(target)]
     best = max(r.fitness for r in results)

@@ -141,6 +141,23 @@ def test_global_start_recovers_a_pose_far_outside_the_local_basin(ellipsoid_case
     assert ev["success"], ev["pose_error"]
 
 
+def test_assumed_start_never_falls_back_to_the_global_one(ellipsoid_case, ellipsoid_target, monkeypatch):
+    """start 'assumed' refines from the assumed pose only, however poor its fit: the fallback to the global
+    starts is auto's (d8a6540 had made it run for 'assumed' too, so --start assumed could return a fit
+    turned 180 deg)."""
+    def no_global(*args, **kwargs):
+        raise AssertionError("global alignment computed for start='assumed'")
+    monkeypatch.setattr(rigid, "global_alignment", no_global)
+    contacts = _contacts(ellipsoid_case)
+    assumed = se3.inv(ellipsoid_case.true_base_T_phantom)
+    result = rigid.register_rigid(contacts.points_m, -contacts.probe_axis, ellipsoid_target, assumed, "assumed",
+                                  min_fitness=1.01, max_correction_deg=0.0)
+    assert result.start == "assumed"
+    with pytest.raises(AssertionError, match="global alignment"):
+        rigid.register_rigid(contacts.points_m, -contacts.probe_axis, ellipsoid_target, assumed, "auto",
+                             min_fitness=1.01)
+
+
 def test_metrics_against_analytic_values():
     truth = se3.make(translation=(0.55, 0.0, 0.8))
     error = se3.make(se3.rotation_about([0, 0, 1], np.deg2rad(2.0)), (0.003, 0.0, 0.0))
