@@ -1,9 +1,10 @@
 """The run configuration: one frozen dataclass per stage, assembled from one TOML file.
 
 Each stage's parameters are declared next to the code that uses them (``acquisition/planning.py`` holds
-``PlanParams``, ...) with :func:`pipeline.params.param`; this module only assembles them. The defaults
-are ``data/configs/default.toml`` (the synthetic breast MRI job); ``data/configs/phantom.toml`` is the
-paper's phantom (the paper experiment's default).
+``PlanParams``, ...) with :func:`pipeline.params.param`; this module only assembles them. Without a file
+the run config is ``data/configs/default.toml`` (the synthetic breast MRI job); ``data/configs/phantom.toml``
+is the paper's phantom (the paper experiment's default). A key a file leaves out takes the parameter's own
+default, which is the paper phantom's set-up, not default.toml's (README, Configuration).
 """
 
 from __future__ import annotations
