@@ -160,3 +160,24 @@ def test_plan_from_config_places_the_tissue_with_the_seeded_calibration_error(tm
     assert np.allclose(a.base_T_probe, a.base_T_phantom @ a.phantom_T_probe, atol=1e-12)
     assert a.variant == 3 and np.ptp(a.phantom_T_probe[:, 2, 3]) < 1e-15
     assert (tmp_path / "a" / "run.rrd").is_file()
+
+
+def test_a_plan_on_another_surface_is_not_scanned(tmp_path, dome_stl, capsys):
+    """`rbus plan --surface dome.stl` then `rbus scan --plan` with a config whose tissue is the paper phantom:
+    the scan images the config's tissue, so it would follow a path planned on the dome over the phantom
+    (the README's flow with the default config scanned the breast MRI: 0 % contact). It is refused before
+    the robot moves; a config naming the same file passes the check."""
+    from acquisition.tissue_models import load_tissue_model
+    from pipeline.config import load_config
+    from pipeline.stages.scan import check_plan_tissue
+
+    assert main(["plan", "--surface", str(dome_stl), "--path", "line", "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    code = main(["scan", "--plan", str(tmp_path / "plan.h5"), "--config", str(PHANTOM_CONFIG), "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "planned on 'dome.stl'" in err and "'paper_phantom'" in err and "[tissue]" in err, err
+    assert not (tmp_path / "scan.h5").exists()
+    config = tmp_path / "dome.toml"
+    config.write_text(f'[tissue]\nkind = "mesh"\npath = "{dome_stl}"\n')
+    check_plan_tissue(read_plan(tmp_path / "plan.h5"), load_tissue_model(load_config(config), cache_dir=None))

@@ -37,6 +37,7 @@ from acquisition.surface_feedforward import SurfaceFeedforward
 from acquisition.trajectory import MultiPassTrajectory, Phase, ScanTrajectory, along_axis
 from acquisition.ultrasound import UltrasoundSimulator
 from pipeline.config import RunConfig
+from pipeline.errors import InputError
 from pipeline.params import to_dict
 from pipeline.progress import say
 from pipeline.recording import stage_recording
@@ -175,6 +176,18 @@ def closest_bed_attrs(result: ScanResult) -> dict:
             "arm_bed_clearance_time_s": result.closest_bed_time_s}
 
 
+def check_plan_tissue(plan: Plan, tissue, plan_path: str | Path = "plan.h5") -> None:
+    """Refuse a plan made on another surface than the tissue the scan images (the config's ``[tissue]``):
+    the robot would follow a path planned on one surface over another, placed by ``[placement]``. A plan
+    whose surface has no name is not checked."""
+    if plan.surface_name and plan.surface_name != tissue.name:
+        raise InputError(
+            f"{plan_path} was planned on {plan.surface_name!r}, but the scan images the config's tissue "
+            f"{tissue.name!r} ([tissue] kind, path) at [placement]; to scan your own surface, name it in the "
+            f"config ([tissue] kind = \"mesh\" or \"mri\", path = the file, [placement] its pose) and pass "
+            f"the same --config to rbus plan and rbus scan (or rbus run --config)")
+
+
 def run(config: RunConfig, out_dir: str | Path, plan_file: str | Path | None = None, force: bool = False,
         scan_file: str | Path | None = None) -> Path:
     """Scan the plan (default ``out_dir/plan.h5``) into ``out_dir/scan.h5`` and the recording."""
@@ -192,6 +205,7 @@ def run(config: RunConfig, out_dir: str | Path, plan_file: str | Path | None = N
     writer = open_scan_file(path, truth, attrs, overwrite=force)
     try:
         tissue = load_tissue_model(config)
+        check_plan_tissue(plan, tissue, plan_path)
         loop = prepare(config, plan, tissue, truth, config.seed)
     except BaseException:
         writer.close(complete=False)
