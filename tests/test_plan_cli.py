@@ -178,6 +178,10 @@ def test_a_plan_on_another_surface_is_not_scanned(tmp_path, dome_stl, capsys):
     assert code == 2
     assert "planned on 'dome.stl'" in err and "'paper_phantom'" in err and "[tissue]" in err, err
     assert not (tmp_path / "scan.h5").exists()
+    (tmp_path / "scan.h5").write_text("an earlier scan")   # --force does not lose it to a refused plan
+    assert main(["scan", "--plan", str(tmp_path / "plan.h5"), "--config", str(PHANTOM_CONFIG), "--out", str(tmp_path),
+                 "--force"]) == 2
+    assert (tmp_path / "scan.h5").read_text() == "an earlier scan"
     config = tmp_path / "dome.toml"
     config.write_text(f'[tissue]\nkind = "mesh"\npath = "{dome_stl}"\n')
     check_plan_tissue(read_plan(tmp_path / "plan.h5"), load_tissue_model(load_config(config), cache_dir=None))

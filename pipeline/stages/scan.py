@@ -202,10 +202,10 @@ def run(config: RunConfig, out_dir: str | Path, plan_file: str | Path | None = N
     attrs = {"plan_file": str(plan_path.resolve()), "variant": plan.variant, "servo": bool(config.servo.enabled),
              "controller": config.servo.controller, "seed": config.seed, "config": to_dict(config),
              "feature_names": list(FEATURE_NAMES)}
+    tissue = load_tissue_model(config)
+    check_plan_tissue(plan, tissue, plan_path)   # before the writer: --force keeps the old scan.h5 then
     writer = open_scan_file(path, truth, attrs, overwrite=force)
     try:
-        tissue = load_tissue_model(config)
-        check_plan_tissue(plan, tissue, plan_path)
         loop = prepare(config, plan, tissue, truth, config.seed)
     except BaseException:
         writer.close(complete=False)
