@@ -120,7 +120,7 @@ def register_contacts(contacts: ContactPoints, target: SkinTarget, assumed_mri_T
         return Registration(icp.mri_T_base, icp, obs, contacts, assumed_mri_T_base)
     icp = rigid.register_rigid(contacts.points_m, -contacts.probe_axis, target, assumed_mri_T_base, params.start,
                                params.schedule_m, params.kernel, params.kernel_ratio, params.max_iterations,
-                               params.min_fitness, seed, params.max_correction_deg)
+                               params.min_fitness, seed, params.max_correction_deg, params.max_correction_m)
     if params.indentation_direction == "normal" and contacts.indentation_source != "none":
         for _ in range(params.normal_passes):
             _, normals = target.closest(se3.apply(icp.mri_T_base, contacts.face_m))

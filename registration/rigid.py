@@ -128,7 +128,7 @@ def register_rigid(points_m: np.ndarray, outward_normals: np.ndarray, target: Sk
                    assumed_mri_T_base: np.ndarray | None, start: str = "auto",
                    schedule_m: tuple[float, ...] = DEFAULT_SCHEDULE_M, kernel: str = "tukey",
                    kernel_ratio: float = 0.5, max_iterations: int = 30, min_fitness: float = 0.9,
-                   seed: int = 0, max_correction_deg: float = 45.0) -> RigidResult:
+                   seed: int = 0, max_correction_deg: float = 45.0, max_correction_m: float = 0.1) -> RigidResult:
     """Register contact points (N, 3, base frame) to the skin target; returns mri_T_base.
 
     ``start``: ``"assumed"`` refines from ``assumed_mri_T_base``; ``"global"`` from a global alignment and
@@ -137,7 +137,9 @@ def register_rigid(points_m: np.ndarray, outward_normals: np.ndarray, target: Sk
     falling back to the global starts when the result's fitness at the finest distance is below
     ``min_fitness`` or it turned the assumed pose by more than ``max_correction_deg`` (the assumed pose
     was too far). The best fit wins; fits within 0.005 of it are tied,
-    and the tie goes to the one closest in rotation to the assumed pose.
+    and the tie goes to the one closest in rotation to the assumed pose. With ``"auto"``, the fits that
+    move the assumed pose by more than ``max_correction_m`` / ``max_correction_deg`` (an implausible
+    correction, e.g. a skin that also fits turned over) compete only when no other fit is left.
     """
     if start not in ("assumed", "global", "auto"):
         raise ValueError(f"unknown registration start {start!r}; use 'assumed', 'global' or 'auto'")
@@ -156,11 +158,22 @@ def register_rigid(points_m: np.ndarray, outward_normals: np.ndarray, target: Sk
             se3.distance(se3.inv(results[0].mri_T_base), se3.inv(assumed_mri_T_base))[1]) > max_correction_deg):
         aligned = global_alignment(points_m, outward_normals, target, seed=seed)
         results += [refined("global", turn @ aligned) for turn in symmetry_turns(target)]
+    if start == "auto":
+        plausible = [r for r in results if _plausible(r.mri_T_base, assumed_mri_T_base, max_correction_m,
+                                                      max_correction_deg)]
+        results = plausible or results
     best = max(r.fitness for r in results)
     tied = [r for r in results if r.fitness >= best - 0.005]
     if assumed_mri_T_base is None:
         return min(tied, key=lambda r: r.inlier_rmse_m)
     return min(tied, key=lambda r: se3.distance(se3.inv(r.mri_T_base), se3.inv(assumed_mri_T_base))[1])
+
+
+def _plausible(mri_T_base: np.ndarray, assumed_mri_T_base: np.ndarray, max_correction_m: float,
+               max_correction_deg: float) -> bool:
+    """Whether ``mri_T_base`` moves the assumed phantom pose by at most the plausible correction."""
+    translation_m, rotation_rad = se3.distance(se3.inv(assumed_mri_T_base), se3.inv(mri_T_base))
+    return translation_m <= max_correction_m and np.rad2deg(rotation_rad) <= max_correction_deg
 
 
 def refine_in_subspace(points_m: np.ndarray, target: SkinTarget, mri_T_base: np.ndarray, basis: np.ndarray,

@@ -158,6 +158,30 @@ def test_assumed_start_never_falls_back_to_the_global_one(ellipsoid_case, ellips
                              min_fitness=1.01)
 
 
+def test_auto_start_prefers_a_plausible_fit_to_a_better_one_turned_over(ellipsoid_case, ellipsoid_target,
+                                                                         monkeypatch):
+    """auto: when the assumed pose's fit is poor (fitness below min_fitness) and a global start fits better
+    turned by 180 deg, the turned fit would be reported implausible; a fit within the plausible correction
+    wins instead (the own-MRI job: the whole image's skin includes the chest wall, the assumed fit had 0.81,
+    a fit turned 179.7 deg won and the registration was refused). Fits are scored here by their turn from
+    the assumed pose: 1.0 beyond 90 deg, 0.8 within."""
+    assumed = se3.inv(ellipsoid_case.true_base_T_phantom)
+    turned = se3.make(se3.rotation_about([0.0, 1.0, 0.0], np.pi)) @ assumed
+
+    def scored(source, target, mri_T_base, *args, **kwargs):
+        rotation_deg = np.rad2deg(se3.distance(se3.inv(assumed), se3.inv(mri_T_base))[1])
+        return mri_T_base, type("Fit", (), {"fitness": 1.0 if rotation_deg > 90 else 0.8, "inlier_rmse": 1e-4})
+    monkeypatch.setattr(rigid, "refine_point_to_plane", scored)
+    monkeypatch.setattr(rigid, "global_alignment", lambda *args, **kwargs: turned)
+    contacts = _contacts(ellipsoid_case)
+    result = rigid.register_rigid(contacts.points_m, -contacts.probe_axis, ellipsoid_target, assumed, "auto")
+    assert np.rad2deg(se3.distance(se3.inv(assumed), se3.inv(result.mri_T_base))[1]) <= 45.0
+    # with a plausible correction allowed to be anything, the better (turned) fit wins as before
+    result = rigid.register_rigid(contacts.points_m, -contacts.probe_axis, ellipsoid_target, assumed, "auto",
+                                  max_correction_deg=180.0)
+    assert result.fitness == 1.0
+
+
 def test_metrics_against_analytic_values():
     truth = se3.make(translation=(0.55, 0.0, 0.8))
     error = se3.make(se3.rotation_about([0, 0, 1], np.deg2rad(2.0)), (0.003, 0.0, 0.0))
