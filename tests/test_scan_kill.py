@@ -88,3 +88,27 @@ def test_ctrl_c_mid_scan_says_so_in_the_file(tmp_path, monkeypatch):
     scan = read_scan(tmp_path / "scan.h5")
     assert not scan.complete and scan.attrs["stop_reason"] == "interrupted (Ctrl-C / SIGINT)"
     assert scan.n_frames >= 0.3 * cfg.scan.image_rate_hz and scan.frames["time"][-1] <= stop_s
+
+
+def test_a_scan_refused_before_the_robot_moves_leaves_the_old_scan_as_it_was(tmp_path, monkeypatch):
+    """rbus scan --force on a folder holding a finished scan.h5: a refusal of the set-up (the reach check of
+    prepare) leaves that file untouched (it was opened for writing first, and deleted by the refusal);
+    without --force the refusal to replace it comes before the set-up."""
+    from pipeline.stages import scan as stage
+    (tmp_path / "config.toml").write_text(SHORT_SCAN_TOML)
+    cfg = load_config(tmp_path / "config.toml")
+    phantom = planned_phantom(cfg)
+    write_plan(tmp_path / "plan.h5", phantom.plan)
+    old = tmp_path / "scan.h5"
+    stage.open_scan_file(old, phantom.true_base_T_phantom, {"seed": 7}, overwrite=False).close(complete=True)
+    before = old.read_bytes()
+
+    def refused(*args, **kwargs):
+        raise ValueError("waypoint 3 is out of reach")
+    monkeypatch.setattr(stage, "prepare", refused)
+    monkeypatch.chdir(tmp_path)   # MuJoCo may write MUJOCO_LOG.TXT into the working folder
+    with pytest.raises(ValueError, match="out of reach"):
+        stage.run(cfg, tmp_path, force=True)
+    assert old.read_bytes() == before
+    with pytest.raises(Exception, match="--force"):   # before the set-up: prepare is not reached
+        stage.run(cfg, tmp_path, force=False)

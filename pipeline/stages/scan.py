@@ -42,7 +42,7 @@ from pipeline.params import to_dict
 from pipeline.progress import say
 from pipeline.recording import stage_recording
 from pipeline.store.plan import Plan, read_plan
-from pipeline.store.scan import ScanWriter
+from pipeline.store.scan import ScanWriter, check_replaceable
 
 SCAN_FILE = "scan.h5"
 _NOISE_STREAM = zlib.crc32(b"scan-noise")
@@ -203,14 +203,10 @@ def run(config: RunConfig, out_dir: str | Path, plan_file: str | Path | None = N
              "controller": config.servo.controller, "seed": config.seed, "config": to_dict(config),
              "feature_names": list(FEATURE_NAMES)}
     tissue = load_tissue_model(config)
-    check_plan_tissue(plan, tissue, plan_path)   # before the writer: --force keeps the old scan.h5 then
+    check_replaceable(path, force)   # at once, before the set-up's seconds
+    check_plan_tissue(plan, tissue, plan_path)
+    loop = prepare(config, plan, tissue, truth, config.seed)   # (its refusals leave an old scan.h5 as it was)
     writer = open_scan_file(path, truth, attrs, overwrite=force)
-    try:
-        loop = prepare(config, plan, tissue, truth, config.seed)
-    except BaseException:
-        writer.close(complete=False)
-        path.unlink(missing_ok=True)
-        raise
     say(f"scan: {len(plan)} waypoints, {plan.s[-1] * 1e3:.0f} mm at {config.trajectory.scan_speed_m_s * 1e3:.0f} mm/s, "
         f"servo {'on (' + config.servo.controller + ')' if config.servo.enabled else 'off'} -> {path}")
     if isinstance(loop.trajectory, MultiPassTrajectory) and config.trajectory.joint_transits:

@@ -156,6 +156,13 @@ class _Rows:
             self.allocated = rows
 
 
+def check_replaceable(path: str | Path, overwrite: bool) -> None:
+    """Refuse (StoreError) to replace a finished scan at ``path`` unless ``overwrite``."""
+    path = Path(path)
+    if path.exists() and not overwrite and _is_complete(path):
+        raise store.StoreError(f"{path} holds a finished scan; pass --force (overwrite=True) to replace it")
+
+
 class ScanWriter:
     """Append frames and control rows to a new ``scan.h5``.
 
@@ -179,8 +186,7 @@ class ScanWriter:
                  control_fields: dict | None = None, attrs: dict | None = None,
                  ground_truth: dict | None = None, overwrite: bool = False):
         self.path = Path(path)
-        if self.path.exists() and not overwrite and _is_complete(self.path):
-            raise store.StoreError(f"{self.path} holds a finished scan; pass --force (overwrite=True) to replace it")
+        check_replaceable(self.path, overwrite)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = h5py.File(self.path, "w", libver="latest")
         f = self._f
