@@ -40,3 +40,11 @@ def planned_phantom(cfg: RunConfig) -> PlannedPhantom:
     truth = true_base_T_phantom(cfg.placement)
     plan = make_plan(tissue.surface_vertices_m, tissue.surface_faces, cfg.plan, truth, true_base_T_phantom=truth)
     return PlannedPhantom(tissue, truth, plan)
+
+
+def short_scan(folder) -> tuple[RunConfig, PlannedPhantom]:
+    """:data:`SHORT_SCAN_TOML` written to ``folder``/config.toml, loaded, and its planned phantom."""
+    from pipeline.config import load_config
+    (folder / "config.toml").write_text(SHORT_SCAN_TOML)
+    cfg = load_config(folder / "config.toml")
+    return cfg, planned_phantom(cfg)

@@ -12,10 +12,9 @@ import numpy as np
 import pytest
 
 from pipeline import se3
-from pipeline.config import load_config
 from pipeline.store.plan import write_plan
 from pipeline.store.scan import read_scan
-from tests.planned_phantom import SHORT_SCAN_TOML, planned_phantom
+from tests.planned_phantom import short_scan
 
 def _frames_written(path: Path) -> int:
     try:
@@ -26,14 +25,12 @@ def _frames_written(path: Path) -> int:
 
 
 def test_sigkill_mid_scan_leaves_every_frame_readable(tmp_path):
-    config_file = tmp_path / "config.toml"
-    config_file.write_text(SHORT_SCAN_TOML)
-    cfg = load_config(config_file)
-    write_plan(tmp_path / "plan.h5", planned_phantom(cfg).plan)
+    cfg, phantom = short_scan(tmp_path)
+    write_plan(tmp_path / "plan.h5", phantom.plan)
     scan_file = tmp_path / "scan.h5"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "scan", "--plan", str(tmp_path / "plan.h5"),
-                             "--out", str(tmp_path), "--config", str(config_file)],
+                             "--out", str(tmp_path), "--config", str(tmp_path / "config.toml")],
                             cwd=Path(__file__).resolve().parents[1], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
@@ -68,9 +65,7 @@ def test_ctrl_c_mid_scan_says_so_in_the_file(tmp_path, monkeypatch):
     from acquisition.trajectory import Phase
     from pipeline.stages.scan import open_scan_file, prepare, scan_to_file
     monkeypatch.chdir(tmp_path)   # MuJoCo may write MUJOCO_LOG.TXT into the working folder
-    (tmp_path / "config.toml").write_text(SHORT_SCAN_TOML)
-    cfg = load_config(tmp_path / "config.toml")
-    phantom = planned_phantom(cfg)
+    cfg, phantom = short_scan(tmp_path)
     loop = prepare(cfg, phantom.plan, phantom.tissue, phantom.true_base_T_phantom, cfg.seed)
     stop_s = loop.trajectory.starts[Phase.SCAN] + 0.3
     fri = loop.session.fri
@@ -95,9 +90,7 @@ def test_a_scan_refused_before_the_robot_moves_leaves_the_old_scan_as_it_was(tmp
     prepare) leaves that file untouched (it was opened for writing first, and deleted by the refusal);
     without --force the refusal to replace it comes before the set-up."""
     from pipeline.stages import scan as stage
-    (tmp_path / "config.toml").write_text(SHORT_SCAN_TOML)
-    cfg = load_config(tmp_path / "config.toml")
-    phantom = planned_phantom(cfg)
+    cfg, phantom = short_scan(tmp_path)
     write_plan(tmp_path / "plan.h5", phantom.plan)
     old = tmp_path / "scan.h5"
     stage.open_scan_file(old, phantom.true_base_T_phantom, {"seed": 7}, overwrite=False).close(complete=True)

@@ -12,10 +12,9 @@ from acquisition.fri import MujocoRobot
 from acquisition.robot_model import HOME_Q
 from acquisition.scene import Scene
 from acquisition.trajectory import Phase
-from pipeline.config import load_config
 from pipeline.stages.scan import open_scan_file, prepare, scan_to_file
 from pipeline.store.scan import read_scan
-from tests.planned_phantom import SHORT_SCAN_TOML, planned_phantom
+from tests.planned_phantom import short_scan
 
 
 @pytest.fixture(autouse=True)
@@ -78,9 +77,7 @@ def test_a_diverging_free_space_step_is_refused():
 
 
 def test_a_scan_whose_physics_fails_stops_there_with_every_frame_readable(tmp_path):
-    (tmp_path / "config.toml").write_text(SHORT_SCAN_TOML)
-    cfg = load_config(tmp_path / "config.toml")
-    phantom = planned_phantom(cfg)
+    cfg, phantom = short_scan(tmp_path)
     loop = prepare(cfg, phantom.plan, phantom.tissue, phantom.true_base_T_phantom, cfg.seed)
     fault_s = loop.trajectory.starts[Phase.SCAN] + 0.5
     fri = loop.session.fri
