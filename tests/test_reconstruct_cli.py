@@ -17,7 +17,7 @@ from reconstruction.plus_sequence import PlusSequence, read_sequence, write_sequ
 from tests.test_compounding import PROBE, pixel_points, sphere_field, sweep
 
 
-def write_scan(path, n=40, with_confidence=True, poses=None):
+def write_scan(path, n=40, with_confidence=True, poses=None, confidence=0.8):
     base_T_pixel = sweep(n, step_m=0.5e-3)
     base_T_probe = base_T_pixel @ np.linalg.inv(PROBE.probe_T_image()) if poses is None else poses
     images = sphere_field(pixel_points(base_T_pixel)).astype(np.uint8)
@@ -27,7 +27,7 @@ def write_scan(path, n=40, with_confidence=True, poses=None):
         for i in range(len(base_T_probe)):
             frame = {"image": images[i % n], "base_T_probe": base_T_probe[i], "time": 0.04 * i}
             if with_confidence:
-                frame["confidence"] = np.full((PROBE.rows, PROBE.columns), 0.8, np.float32)
+                frame["confidence"] = np.full((PROBE.rows, PROBE.columns), confidence, np.float32)
             writer.append_frame(frame)
     return path
 
@@ -49,6 +49,16 @@ def test_reconstruct_scan_with_recording_and_exports(tmp_path):
                              capture_output=True, text=True, check=True).stdout
     for entity in ("slice_xy", "slice_xz", "slice_yz", "isosurface"):
         assert f"world/volume/{entity}" in printed
+
+
+def test_an_empty_volume_says_why(tmp_path, capsys):
+    """Confidence 0 everywhere (the probe never coupled): the confidence-weighted volume has no hit voxel,
+    and the stage says so with the way out (it wrote the empty volume without a word before)."""
+    scan = write_scan(tmp_path / "scan.h5", n=5, confidence=0.0)
+    assert main(["reconstruct", "--input", str(scan), "--out", str(tmp_path / "run"), "--no-recording"]) == 0
+    assert not read_volume(tmp_path / "run" / "volume.h5").mask.any()
+    err = capsys.readouterr().err
+    assert "no voxel was hit" in err and "never coupled" in err and "nearest_mean" in err
 
 
 def test_methods_and_spacing_override(tmp_path):

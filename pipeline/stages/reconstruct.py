@@ -55,7 +55,21 @@ def run(config: RunConfig, out_dir: str | Path, *, input_file: str | Path | None
         f"{shape[2]} x {shape[1]} x {shape[0]} voxels of {volume.spacing_m[0] * 1e3:g} mm, "
         f"{100 * volume.mask.mean():.1f} % hit, {100 * volume.filled.mean():.1f} % filled ({settings.method}, "
         f"{settings.arithmetic}) -> {out_file}")
+    if not volume.mask.any():
+        say(f"reconstruct: no voxel was hit, the volume is empty: {_why_empty(volume)}")
     return out_file
+
+
+def _why_empty(volume: Volume) -> str:
+    """Why no frame reached a voxel, from the volume's parameters, with what to do."""
+    p = volume.parameters
+    if p["frames_used"] == 0:
+        return f"none of the {p['frames_total']} frames was usable (tracking invalid, or all skipped)"
+    if p["confidence_weighted"]:
+        return ("every pixel's confidence weight was 0 (the probe never coupled to the skin); "
+                "--method nearest_mean compounds the images unweighted")
+    return ("no frame's pixels lie inside the PLUS config's clip rectangle and fan and its output extent; "
+            "check those in --plus-config")
 
 
 def log_volume(rec: rr.RecordingStream, volume: Volume, isosurface_percentile: float = 90.0) -> None:
