@@ -84,10 +84,14 @@ def test_base_T_phantom_text_file_in_millimetres(tmp_path, dome_stl):
     (np.diag([2.0, 1, 1, 1]), "not rigid"),
     (np.full((4, 4), np.nan), "NaN"),
     (np.eye(3), "4x4"),
+    (None, "is empty"),   # one line, no numpy warning before it
 ])
 def test_bad_base_T_phantom_is_refused(tmp_path, dome_stl, capsys, matrix, message):
     pose_file = tmp_path / "pose.txt"
-    np.savetxt(pose_file, matrix)
+    if matrix is None:
+        pose_file.write_text("")
+    else:
+        np.savetxt(pose_file, matrix)
     code = main(["plan", "--surface", str(dome_stl), "--base-T-phantom", str(pose_file), "--out", str(tmp_path)])
     assert code == 2
     err = capsys.readouterr().err

@@ -72,13 +72,16 @@ def read_pose(path: Path, metres_per_unit: float) -> np.ndarray:
     if not path.is_file():
         raise InputError(f"--base-T-phantom file {path} does not exist")
     text = path.read_text()
+    if not text.strip():
+        raise InputError(f"{path} is empty; write base_T_phantom as 4 rows of 4 numbers or a JSON list of 4 lists")
     try:
         T = np.array(json.loads(text), float) if text.lstrip().startswith("[") else np.loadtxt(path, ndmin=2)
     except ValueError as exc:
         raise InputError(f"{path}: not a 4x4 matrix of numbers ({exc}); write 4 rows of 4 numbers "
                          f"or a JSON list of 4 lists") from exc
     if T.shape != (4, 4):
-        raise InputError(f"{path}: base_T_phantom must be 4x4, got shape {T.shape}")
+        raise InputError(f"{path}: base_T_phantom must be 4x4, got shape {T.shape}; write 4 rows of 4 numbers "
+                         f"or a JSON list of 4 lists")
     T = T.copy()
     T[:3, 3] *= metres_per_unit
     return se3.check_rigid(T, f"--base-T-phantom {path}")
