@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 
 from pipeline import summary  # noqa: E402
 from pipeline.params import to_dict  # noqa: E402
+from pipeline.run import MANIFEST_DIR, read_manifest  # noqa: E402
 from pipeline import se3  # noqa: E402
 from pipeline.store import StoreError  # noqa: E402
 from pipeline.store.plan import read_plan  # noqa: E402
@@ -31,7 +32,6 @@ from registration.report import read_registered_pose  # noqa: E402
 REPORT_FILE = "report.md"
 CONFIG_FILE = "config.json"
 FIGURE_DIR = "figures"
-MANIFEST_DIR = ".rbus"
 # Distributions whose versions the report lists (import name differs for some: pin is pinocchio).
 PACKAGES = ("rbus", "numpy", "scipy", "h5py", "mujoco", "pin", "open3d", "rerun-sdk", "trimesh",
             "opencv-python-headless", "scikit-image", "matplotlib")
@@ -111,14 +111,7 @@ def _run_config(out_dir: Path, scan) -> tuple[dict | None, str]:
 
 def _manifests(out_dir: Path) -> list[dict]:
     """The runner's stage manifests, in pipeline order (unknown stages last)."""
-    found = []
-    for path in (out_dir / MANIFEST_DIR).glob("*.json"):
-        try:
-            manifest = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            continue
-        if isinstance(manifest, dict) and isinstance(manifest.get("outputs", {}), dict):
-            found.append(manifest)
+    found = [m for m in map(read_manifest, (out_dir / MANIFEST_DIR).glob("*.json")) if m is not None]
     order = [*summary.STAGE_FILES, "report"]
     return sorted(found, key=lambda m: (order.index(m["stage"]) if m.get("stage") in order else len(order),
                                         str(m.get("stage"))))

@@ -63,17 +63,21 @@ def _manifest_path(out_dir: Path, stage: Stage) -> Path:
     return out_dir / MANIFEST_DIR / f"{stage.name}.json"
 
 
-def is_up_to_date(stage: Stage, config: RunConfig, out_dir: Path) -> bool:
-    """True when the stage's manifest matches its current inputs and its outputs are unchanged."""
-    path = _manifest_path(out_dir, stage)
-    if not path.is_file():
-        return False
+def read_manifest(path: Path) -> dict | None:
+    """A stage's manifest file, or None when it is damaged (not a JSON object with an ``outputs`` object)."""
     try:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError:
+        return None
+    return manifest if isinstance(manifest, dict) and isinstance(manifest.get("outputs", {}), dict) else None
+
+
+def is_up_to_date(stage: Stage, config: RunConfig, out_dir: Path) -> bool:
+    """True when the stage's manifest matches its current inputs and its outputs are unchanged."""
+    path = _manifest_path(out_dir, stage)
+    manifest = read_manifest(path) if path.is_file() else None
+    if manifest is None:   # absent or damaged: redo the stage
         return False
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("outputs", {}), dict):
-        return False   # damaged: redo the stage
     if manifest.get("inputs") != input_digest(stage, config, out_dir):
         return False
     for name in stage.outputs:
