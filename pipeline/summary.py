@@ -240,9 +240,10 @@ def volume_figures(volume: Volume) -> dict:
 def registration_figures(doc: dict) -> dict:
     """The registration's status, errors against truth, TRE and under-constrained directions
     (from ``registration.json``; lengths converted back to metres, angles to radians)."""
+    rmse_mm = doc.get("icp", {}).get("inlier_rmse_mm")   # null when undefined (no inliers)
     out = {"status": doc.get("status", ""), "start": doc.get("start", ""),
            "contact_points": doc.get("contact_points", {}).get("n"),
-           "icp_inlier_rmse_m": 1e-3 * rmse if (rmse := doc.get("icp", {}).get("inlier_rmse_mm")) is not None else None,
+           "icp_inlier_rmse_m": None if rmse_mm is None else 1e-3 * rmse_mm,
            "free_directions": [d.get("description", "") for d in
                                doc.get("observability", {}).get("free_directions", [])]}
     for key in ("pose_error", "initial_pose_error", "correction"):

@@ -32,8 +32,7 @@ def write_json(path: Path, evaluation: dict, inputs: dict) -> Path:
            "coordinates, metres, to phantom = MRI coordinates, metres", **evaluation, "inputs": inputs}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".partial")
-    plain = json.loads(json.dumps(doc, default=_plain))
-    tmp.write_text(json.dumps(_null_if_not_finite(plain), indent=2, allow_nan=False) + "\n")
+    tmp.write_text(json.dumps(_json_value(doc), indent=2, allow_nan=False) + "\n")
     tmp.replace(path)
     return path
 
@@ -64,25 +63,27 @@ def read_registered_pose(path: str | Path) -> np.ndarray:
     return se3.inv(mri_T_base)
 
 
-def _null_if_not_finite(value):
-    """``value`` (plain JSON types) with every NaN or infinite float replaced by None."""
+def _json_value(value):
+    """``value`` in JSON's types: numpy arrays and scalars as lists and Python numbers, paths as strings, a
+    NaN or infinite float as None (JSON has neither); other types are left for json.dumps to refuse."""
     if isinstance(value, dict):
-        return {k: _null_if_not_finite(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_null_if_not_finite(v) for v in value]
+        return {k: _json_value(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_json_value(v) for v in value]
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        value = value.item()
+    if isinstance(value, Path):
+        return str(value)
     if isinstance(value, float) and not np.isfinite(value):
         return None
     return value
 
 
-def _plain(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+def _colour_scale_mm(distances_mm: np.ndarray) -> float:
+    """The colour scale (mm) of signed distances: their 95th percentile of |d|, at least 1 mm (1 mm for none)."""
+    return max(1.0, float(np.percentile(np.abs(distances_mm), 95))) if len(distances_mm) else 1.0
 
 
 def signed_distance_mm(points_base_m: np.ndarray, mri_T_base: np.ndarray, target: SkinTarget) -> np.ndarray:
@@ -104,7 +105,7 @@ def overlay_figure(path: Path, registration: Registration, target: SkinTarget) -
     for row, (title, T) in enumerate(stages):
         p = 1e3 * se3.apply(T, points)
         d = signed_distance_mm(points, T, target)
-        lim = max(1.0, float(np.percentile(np.abs(d), 95))) if len(d) else 1.0   # no contact points: no scale
+        lim = _colour_scale_mm(d)
         for col, (i, j, view) in enumerate(((0, 2, "side (x-z)"), (0, 1, "from below (x-y)"))):
             ax = axes[row, col]
             ax.scatter(skin[:, i], skin[:, j], s=0.3, c="0.8")
@@ -248,6 +249,6 @@ def log_overlay(rec: rr.RecordingStream, registration: Registration, target: Ski
     points = registration.contacts.points_m
     if len(points):
         d = signed_distance_mm(points, registration.mri_T_base, target)
-        lim = max(1.0, float(np.percentile(np.abs(d), 95))) if len(d) else 1.0   # no contact points: no scale
+        lim = _colour_scale_mm(d)
         colours = (255 * plt.get_cmap("coolwarm")((d / lim + 1) / 2)[:, :3]).astype(np.uint8)
         rec.log("world/registration/contact_points", rr.Points3D(points, colors=colours, radii=0.0004), static=True)
