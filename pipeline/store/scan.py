@@ -251,9 +251,7 @@ class ScanWriter:
     def append_control_rows(self, rows: dict[str, np.ndarray]) -> None:
         """Append a block of control-rate rows at once, each field (k, ...) (one copy per field, so a
         200 Hz log costs little); counted in /rows_written with the next frame."""
-        if rows.keys() != self._declared["control"]:
-            missing = set(self._control_names) ^ set(rows)
-            raise ValueError(f"{self.path}: control block: fields {sorted(missing)} missing or undeclared")
+        self._check("control", rows, self._n_control)
         k = len(rows[self._control_names[0]]) if self._control_names else 0
         if k == 0:
             return
@@ -322,6 +320,16 @@ class ScanWriter:
         self.close(complete=exc_type is None)
 
 
+def _counted_rows(path: Path, group: h5py.Group, count: int, rows: str) -> dict[str, np.ndarray]:
+    """The first ``count`` rows of each dataset of ``group``; a dataset with fewer is a StoreError."""
+    out = {}
+    for name, ds in group.items():
+        if len(ds) < count:
+            raise store.StoreError(f"{path}: {ds.name} has {len(ds)} rows but the scan has {count} {rows}")
+        out[name] = ds[:count]
+    return out
+
+
 def _is_complete(path: Path) -> bool:
     try:
         with h5py.File(path, "r") as f:
@@ -355,16 +363,8 @@ def read_scan(path: str | Path, require_complete: bool = False, with_ground_trut
         if n < 0 or m < 0:   # a negative count would slice rows off the end ([:-3]) instead of failing
             raise store.StoreError(f"{path}: the row counts ({n} frames, {m} control rows) are negative; "
                                    f"the file is damaged")
-        frames = {}
-        for name, ds in f["frames"].items():
-            if len(ds) < n:
-                raise store.StoreError(f"{path}: /frames/{name} has {len(ds)} rows but the scan has {n} frames")
-            frames[name] = ds[:n]
-        control = {}
-        for name, ds in (f["control"].items() if "control" in f else ()):
-            if len(ds) < m:
-                raise store.StoreError(f"{path}: /control/{name} has {len(ds)} rows but the scan has {m} control rows")
-            control[name] = ds[:m]
+        frames = _counted_rows(path, f["frames"], n, "frames")
+        control = _counted_rows(path, f["control"], m, "control rows") if "control" in f else {}
         if n == 0:
             raise store.StoreError(f"{path} holds no frames; the scan stopped before its first image")
         try:
