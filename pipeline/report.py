@@ -24,7 +24,7 @@ from pipeline import summary  # noqa: E402
 from pipeline.params import to_dict  # noqa: E402
 from pipeline.run import MANIFEST_DIR, read_manifest  # noqa: E402
 from pipeline import se3  # noqa: E402
-from pipeline.store import StoreError  # noqa: E402
+from pipeline.store import StoreError, json_object  # noqa: E402
 from pipeline.store.plan import read_plan  # noqa: E402
 from pipeline.store.scan import Scan, read_scan  # noqa: E402
 from registration.report import read_registered_pose  # noqa: E402
@@ -97,11 +97,9 @@ def _run_config(out_dir: Path, scan) -> tuple[dict | None, str]:
     path = out_dir / CONFIG_FILE
     if path.is_file():
         try:
-            doc = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            doc = None
-        if isinstance(doc, dict):
-            return doc, CONFIG_FILE
+            return json_object(path.read_text(), str(path), "the scan's @config is used"), CONFIG_FILE
+        except StoreError:   # damaged: fall back to the scan's
+            pass
     try:
         doc = summary.scan_config(scan) if isinstance(scan, Scan) else {}
     except StoreError:
